@@ -1,0 +1,52 @@
+"""One exception tree for the whole package (like python-can's ``CanError``).
+
+The CLIs turn any :class:`BallbotError` into one line on stderr and an exit code
+(DESIGN.md §6): input errors exit 2, faults exit 3. Anything else is a bug (exit 1).
+"""
+
+from __future__ import annotations
+
+
+class BallbotError(Exception):
+    """Root of every error this package raises on purpose."""
+
+    exit_code = 2
+
+
+class ConfigError(BallbotError):
+    """A hardware/YAML configuration is malformed: names the file, the key, the expectation."""
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        where = f"{source}: {key}" if key else source
+        super().__init__(f"{where}: {problem}")
+
+
+class PlanError(BallbotError):
+    """A plan file is malformed, inconsistent, or planning failed."""
+
+
+class UsageError(BallbotError):
+    """Bad command-line arguments."""
+
+
+class BusError(BallbotError):
+    """The CAN bus could not be opened or used (missing interface, channel down, …)."""
+
+
+class ProtocolError(BallbotError):
+    """A CAN frame or database violates the wire protocol (hw_config/ballbot.dbc)."""
+
+
+class FaultError(BallbotError):
+    """A run ended in the FAULT state (safe stop done). Exit code 3."""
+
+    exit_code = 3
+
+    def __init__(self, reason: str, cycle: int | None = None) -> None:
+        self.reason = reason
+        self.cycle = cycle
+        at = f" at cycle {cycle}" if cycle is not None else ""
+        super().__init__(f"FAULT{at}: {reason}")

@@ -1,0 +1,619 @@
+"""DBC → precompiled frame codec (the run-time side of hw_config/ballbot.dbc).
+
+cantools parses the DBC once at start-up; from each message this module generates two
+plain Python functions (``compile`` of generated source) around one precompiled
+``struct.Struct``: signals that are byte-aligned and 8/16/32/64 bits wide are struct
+fields of their own (struct does the sign extension), the bytes between them are
+unsigned fields taken apart with constant shifts and masks (header nibbles, bits, the
+24-bit encoder position). The E2E CRC is filled in / checked with an unrolled table
+lookup per payload byte. Per frame there is no dict, no per-signal loop and no
+allocation beyond the frame (encode) or the result tuple and its floats (decode).
+``tools/bench_can.py`` measures it against cantools and against the one-integer
+alternative (``int.from_bytes`` + shifts, or ``struct '<Q'`` over a padded frame).
+
+Semantics (``tests/protocol/test_codec.py`` proves them equal to cantools):
+
+* ``mc.encode(counter, sender, *values) -> bytes``: values in physical units, in the
+  DBC order of the message's payload signals (``mc.signal_names``). Raw value =
+  ``round((value − offset) / scale)`` (Python's round, like cantools). Out-of-range
+  values **saturate** to the signal's range (the DBC's [min|max] intersected with what
+  the bits can hold) — a sensor reports full scale, a current command cannot wrap to
+  the opposite sign. NaN or a non-number raises :class:`ProtocolError`. ``counter``
+  and ``sender`` are taken mod 16 (the alive counter wraps by design).
+* ``mc.decode(data) -> (crc_ok, counter, sender, *values)``: physical values as plain
+  ``int`` (scale 1, offset 0: enums, bits, counts) or ``float``, computed as
+  ``raw * scale + offset``. A frame whose length is not the message's DLC (or that is
+  not bytes-like) raises :class:`ProtocolError`; a bad CRC does not raise, it is
+  reported as ``crc_ok = False`` for the E2E classification (:mod:`.e2e`).
+"""
+
+from __future__ import annotations
+
+import keyword
+import math
+import numbers
+import struct
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from ..errors import ConfigError, ProtocolError
+from . import crc as _crc
+from .constants import HEADER_SIGNALS
+
+if TYPE_CHECKING:
+    from ..config import HwConfig
+
+MAX_DLC = 8  # classic CAN
+
+# Header layout (docs/ARCHITECTURE.md): name → (start bit, length)
+_HEADER_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4), "Sender": (12, 4)}
+
+
+@dataclass(frozen=True, slots=True)
+class SignalSpec:
+    """One payload signal as the codec packs it (read from the DBC)."""
+
+    name: str
+    start_bit: int  # Intel (little-endian) LSB position
+    length_bits: int
+    signed: bool
+    scale: float
+    offset: float
+    unit: str
+    raw_min: int  # saturation limits of the raw value
+    raw_max: int
+    choices: Mapping[int, str] | None
+    comment: str | None
+
+    @property
+    def is_integer(self) -> bool:
+        """Decodes to int (scale 1, offset 0), else to float."""
+        return self.scale == 1 and self.offset == 0
+
+    @property
+    def minimum(self) -> float:
+        return self.raw_min * self.scale + self.offset
+
+    @property
+    def maximum(self) -> float:
+        return self.raw_max * self.scale + self.offset
+
+    @property
+    def resolution(self) -> float:
+        return self.scale
+
+
+class MessageCodec:
+    """Encoder/decoder of one message; ``encode``/``decode`` are generated functions."""
+
+    encode: Callable[..., bytes]
+    decode: Callable[[bytes | bytearray], tuple[Any, ...]]
+
+    def __init__(
+        self,
+        name: str,
+        frame_id: int,
+        dlc: int,
+        data_id: int,
+        signals: tuple[SignalSpec, ...],
+        *,
+        cycle_time_ms: int | None,
+        send_type: str | None,
+        senders: tuple[str, ...],
+        receivers: tuple[str, ...],
+        comment: str | None,
+    ) -> None:
+        self.name = name
+        self.frame_id = frame_id
+        self.dlc = dlc
+        self.data_id = data_id
+        self.signals = signals
+        self.signal_names = tuple(s.name for s in signals)
+        self.cycle_time_ms = cycle_time_ms
+        self.send_type = send_type  # "Cyclic" or "Event" (DBC GenMsgSendType)
+        self.senders = senders
+        self.receivers = receivers
+        self.comment = comment
+        self.crc_start = _crc.e2e_start(data_id)
+        self.encode, self.decode, self.source = _generate(self)
+
+    def __repr__(self) -> str:
+        return f"MessageCodec({self.name}, id=0x{self.frame_id:03X}, dlc={self.dlc})"
+
+    # -- helpers off the hot path (fault injection, tools, tests) -------------------------
+
+    def crc(self, data: bytes | bytearray) -> int:
+        """The E2E CRC that byte 0 of ``data`` should hold."""
+        return _crc.e2e_crc(self.data_id, data[1 : self.dlc])
+
+    def with_crc(self, data: bytes | bytearray) -> bytes:
+        """``data`` with byte 0 set to its correct CRC (e.g. after tampering with it)."""
+        if len(data) != self.dlc:
+            raise ProtocolError(self._dlc_problem(data))
+        return bytes((self.crc(data),)) + bytes(data[1:])
+
+    def encode_raw(self, counter: int, sender: int, *raw: int) -> bytes:
+        """Pack raw integers (no scaling, no saturation; masked to the field) with a valid CRC.
+
+        For fault injection: any bit pattern a broken node could send (out-of-range
+        values, reserved enum values), still E2E-valid.
+        """
+        if len(raw) != len(self.signals):
+            raise ProtocolError(
+                f"{self.name}: expected {len(self.signals)} raw values, got {len(raw)}"
+            )
+        v = (counter & 0xF) << 8 | (sender & 0xF) << 12
+        for s, r in zip(self.signals, raw, strict=True):
+            v |= (int(r) & ((1 << s.length_bits) - 1)) << s.start_bit
+        return self.with_crc(v.to_bytes(self.dlc, "little"))
+
+    def message(self, data: bytes | bytearray, timestamp: float = 0.0) -> can.Message:
+        """A python-can frame of this message carrying ``data``."""
+        return can.Message(
+            arbitration_id=self.frame_id, is_extended_id=False, data=data, timestamp=timestamp
+        )
+
+    def _dlc_problem(self, data: Any) -> str:
+        try:
+            n = len(data)
+        except TypeError:
+            return f"{self.name}: expected a bytes-like frame, got {type(data).__name__}"
+        return f"{self.name} (0x{self.frame_id:03X}): expected DLC {self.dlc}, got {n} bytes"
+
+    def _encode_problem(self, values: tuple[Any, ...]) -> str:
+        for s, v in zip(("counter", "sender", *self.signal_names), values, strict=False):
+            if not isinstance(v, numbers.Real):  # int, float, bool, numpy scalars
+                return f"{self.name}.{s}: expected a number, got {v!r}"
+            if math.isnan(v):
+                return f"{self.name}.{s}: cannot encode NaN"
+        return f"{self.name}: cannot encode {values!r}"
+
+
+class Codec:
+    """All messages of the DBC, by name (``codec["SYNC"]``) and by CAN id (``by_id``)."""
+
+    def __init__(self, messages: tuple[MessageCodec, ...], database: Any, dbc_path: Path) -> None:
+        self.messages = messages
+        self.by_name: dict[str, MessageCodec] = {m.name: m for m in messages}
+        self.by_id: dict[int, MessageCodec] = {m.frame_id: m for m in messages}
+        self.database = database  # the cantools Database, ids applied (tools, tests)
+        self.dbc_path = dbc_path
+
+    def __getitem__(self, name: str) -> MessageCodec:
+        try:
+            return self.by_name[name]
+        except KeyError:
+            raise ProtocolError(f"{self.dbc_path}: no message named {name!r}") from None
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.by_name
+
+    def __iter__(self) -> Iterator[MessageCodec]:
+        return iter(self.messages)
+
+    def __len__(self) -> int:
+        return len(self.messages)
+
+    def bus_load(
+        self, rate_hz: float, heartbeat_period_s: float, bitrate: int, *, stuffed: bool = True
+    ) -> float:
+        """Fraction of the bus used by the cyclic traffic (DESIGN.md §4 budget).
+
+        Every cyclic message is sent once per control period except the heartbeats
+        (``HEARTBEAT_*``, once per ``heartbeat_period_s``); event messages (ESTOP) are
+        not counted. ``stuffed``: worst-case bit stuffing.
+        """
+        bits_per_s = 0.0
+        for mc in self.messages:
+            if mc.send_type == "Event":
+                continue
+            per_s = 1.0 / heartbeat_period_s if mc.name.startswith("HEARTBEAT_") else rate_hz
+            bits_per_s += per_s * frame_bits(mc.dlc, stuffed=stuffed)
+        return bits_per_s / bitrate
+
+    @classmethod
+    def from_config(cls, cfg: HwConfig) -> Codec:
+        """Load ``cfg.dbc_path`` and apply the CAN ids of ``cfg.can.ids``."""
+        path = cfg.dbc_path
+        if not path.is_file():
+            raise ConfigError(cfg.source, "can.dbc", f"DBC file not found: {path}")
+        db = _load_database(path)
+        names = {m.name for m in db.messages}
+        for name in cfg.can.ids:
+            if name not in names:
+                raise ConfigError(
+                    cfg.source, f"can.ids.{name}", f"no message {name!r} in {path.name}"
+                )
+        return cls._build(db, path, cfg.can.ids)
+
+    @classmethod
+    def from_dbc(cls, path: str | Path, ids: Mapping[str, int] | None = None) -> Codec:
+        """Load a DBC; ``ids`` (message name → CAN id) override the DBC's frame ids."""
+        p = Path(path)
+        if not p.is_file():
+            raise ProtocolError(f"{p}: DBC file not found")
+        db = _load_database(p)
+        names = {m.name for m in db.messages}
+        for name in ids or {}:
+            if name not in names:
+                raise ProtocolError(f"{p}: ids: no message named {name!r}")
+        return cls._build(db, p, ids or {})
+
+    @classmethod
+    def _build(cls, db: Any, path: Path, ids: Mapping[str, int]) -> Codec:
+        for m in db.messages:
+            if m.name in ids:
+                frame_id = ids[m.name]
+                if not 0 <= frame_id <= 0x7FF:
+                    raise ProtocolError(f"{path}: {m.name}: 0x{frame_id:X} is not an 11-bit id")
+                m.frame_id = frame_id
+        db.refresh()
+        seen: dict[int, str] = {}
+        for m in db.messages:
+            if m.frame_id in seen:
+                raise ProtocolError(
+                    f"{path}: {m.name} and {seen[m.frame_id]} share CAN id 0x{m.frame_id:03X}"
+                )
+            seen[m.frame_id] = m.name
+        messages = tuple(_message_codec(path, m) for m in db.messages)
+        data_ids: dict[int, str] = {}
+        for mc in messages:
+            if mc.data_id in data_ids:
+                raise ProtocolError(
+                    f"{path}: {mc.name} and {data_ids[mc.data_id]} share E2EDataID {mc.data_id}"
+                )
+            data_ids[mc.data_id] = mc.name
+        # The 16-bit data ID enters the CRC as an 8-bit start register: two messages with
+        # the same register would accept each other's frames (same DLC, same CRC).
+        starts: dict[int, str] = {}
+        for mc in messages:
+            if mc.crc_start in starts:
+                raise ProtocolError(
+                    f"{path}: the E2EDataIDs of {mc.name} and {starts[mc.crc_start]} give the"
+                    " same CRC start value; their frames could be mistaken for each other"
+                )
+            starts[mc.crc_start] = mc.name
+        return cls(messages, db, path)
+
+
+def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
+    """Bits of a classic CAN data frame with an 11-bit id, including the interframe space.
+
+    SOF 1 + id 11 + RTR 1 + IDE 1 + r0 1 + DLC 4 + data 8·n + CRC 15 + delimiters,
+    ACK, EOF 10 + IFS 3 = 47 + 8·n (111 for 8 bytes); the 34 + 8·n bits from SOF to
+    the CRC are stuffed, at worst one stuff bit per 4 after the first (135 for 8 bytes).
+    """
+    if not 0 <= dlc <= MAX_DLC:
+        raise ValueError(f"classic CAN DLC is 0..8, got {dlc}")
+    bits = 47 + 8 * dlc
+    if stuffed:
+        bits += (34 + 8 * dlc - 1) // 4
+    return bits
+
+
+def _load_database(path: Path) -> Any:
+    import cantools  # only at start-up
+
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except Exception as exc:  # cantools raises parser-specific types; report them all alike
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ProtocolError(f"{path}: cannot load DBC: {first}") from None
+    return db
+
+
+def _message_codec(path: Path, m: Any) -> MessageCodec:
+    where = f"{path}: {m.name}"
+    if m.is_extended_frame:
+        raise ProtocolError(f"{where}: extended (29-bit) ids are not used by this protocol")
+    if getattr(m, "is_fd", False) or not 2 <= m.length <= MAX_DLC:
+        raise ProtocolError(f"{where}: DLC must be 2..8 (classic CAN), got {m.length}")
+    if m.is_multiplexed():
+        raise ProtocolError(f"{where}: multiplexed messages are not supported")
+    attrs = m.dbc.attributes if m.dbc is not None else {}
+    if "E2EDataID" not in attrs:
+        raise ProtocolError(f"{where}: missing message attribute E2EDataID")
+    data_id = int(attrs["E2EDataID"].value)
+    if not 0 <= data_id <= 0xFFFF:
+        raise ProtocolError(f"{where}: E2EDataID must be 0..65535, got {data_id}")
+
+    by_name = {s.name: s for s in m.signals}
+    for name, (start, length) in _HEADER_LAYOUT.items():
+        s = by_name.get(name)
+        if (
+            s is None
+            or s.start != start
+            or s.length != length
+            or s.is_signed
+            or s.byte_order != "little_endian"
+            or s.scale != 1
+            or s.offset != 0
+        ):
+            raise ProtocolError(
+                f"{where}: header signal {name} must be unsigned little-endian {start}|{length}"
+                " with scale 1, offset 0"
+            )
+    payload = []
+    for s in m.signals:
+        if s.name in HEADER_SIGNALS:
+            continue
+        sw = f"{where}.{s.name}"
+        if s.byte_order != "little_endian":
+            raise ProtocolError(f"{sw}: only little-endian (Intel, @1) signals are supported")
+        if s.is_float:
+            raise ProtocolError(f"{sw}: IEEE float signals are not supported")
+        if s.start < 16 or s.start + s.length > 8 * m.length:
+            raise ProtocolError(
+                f"{sw}: bits {s.start}..{s.start + s.length - 1} must lie in the payload"
+                f" (bits 16..{8 * m.length - 1} of a {m.length}-byte frame)"
+            )
+        if not s.scale > 0:
+            raise ProtocolError(f"{sw}: scale must be positive, got {s.scale}")
+        if not s.name.isidentifier() or keyword.iskeyword(s.name) or s.name.startswith("_"):
+            raise ProtocolError(f"{sw}: signal names must be Python identifiers")
+        payload.append(_signal_spec(s))
+    return MessageCodec(
+        m.name,
+        m.frame_id,
+        m.length,
+        data_id,
+        tuple(payload),
+        cycle_time_ms=m.cycle_time,
+        send_type=m.send_type,
+        senders=tuple(m.senders),
+        receivers=tuple(sorted(m.receivers)),
+        comment=m.comment,
+    )
+
+
+def _to_raw_bound(phys: float, scale: float, offset: float, *, upper: bool) -> int:
+    """The innermost raw integer within a physical bound (tolerating float noise)."""
+    x = (phys - offset) / scale
+    nearest = round(x)
+    if abs(x - nearest) < 1e-6:
+        return nearest
+    return math.floor(x) if upper else math.ceil(x)
+
+
+def _signal_spec(s: Any) -> SignalSpec:
+    if s.is_signed:
+        lo, hi = -(1 << (s.length - 1)), (1 << (s.length - 1)) - 1
+    else:
+        lo, hi = 0, (1 << s.length) - 1
+    if s.minimum is not None:
+        lo = max(lo, _to_raw_bound(s.minimum, s.scale, s.offset, upper=False))
+    if s.maximum is not None:
+        hi = min(hi, _to_raw_bound(s.maximum, s.scale, s.offset, upper=True))
+    return SignalSpec(
+        name=s.name,
+        start_bit=s.start,
+        length_bits=s.length,
+        signed=s.is_signed,
+        scale=s.scale,
+        offset=s.offset,
+        unit=s.unit or "",
+        raw_min=lo,
+        raw_max=hi,
+        choices=dict(s.choices) if s.choices else None,
+        comment=s.comment,
+    )
+
+
+# -- code generation ----------------------------------------------------------------------
+#
+# The frame is cut into struct fields (tools/bench_can.py "codec-variants" measured this
+# against one 64-bit integer with shifts: ~1.5x faster both ways):
+# * a signal that starts on a byte boundary and is 8/16/32/64 bits wide is its own field
+#   (struct does the sign extension);
+# * the bytes between such signals form a "run" holding the other signals (header
+#   nibbles, bits, the 24-bit Position), read as unsigned B/H/I/Q pieces and taken apart
+#   with constant shifts and masks.
+# The CRC is fed byte by byte from the field values (encode) or the frame (decode).
+
+_DIRECT_CODES = {
+    (1, False): "B",
+    (1, True): "b",
+    (2, False): "H",
+    (2, True): "h",
+    (4, False): "I",
+    (4, True): "i",
+    (8, False): "Q",
+    (8, True): "q",
+}
+_PIECES = (8, 4, 2, 1)
+
+
+@dataclass(frozen=True, slots=True)
+class _Bits:
+    """One signal (header or payload) for the generator."""
+
+    key: str  # "crc", "counter", "sender" or the payload signal's index as a string
+    start_bit: int
+    length_bits: int
+    signed: bool
+
+
+@dataclass(slots=True)
+class _Field:
+    offset: int  # first byte
+    size: int  # bytes
+    direct: _Bits | None  # the signal this field is, or None for a run
+    members: list[_Bits]  # the signals inside a run
+    pieces: list[tuple[int, int]]  # run pieces: (byte offset within the run, size)
+
+
+def _layout(dlc: int, bits: list[_Bits]) -> list[_Field]:
+    aligned = {
+        b.start_bit // 8: b
+        for b in bits
+        if b.start_bit % 8 == 0 and b.length_bits in (8, 16, 32, 64)
+    }
+    fields: list[_Field] = []
+    byte = 0
+    while byte < dlc:
+        if byte in aligned:
+            b = aligned[byte]
+            fields.append(_Field(byte, b.length_bits // 8, b, [], []))
+            byte += b.length_bits // 8
+            continue
+        end = byte
+        while end < dlc and end not in aligned:
+            end += 1
+        members = [
+            b for b in bits if b not in aligned.values() and byte * 8 <= b.start_bit < end * 8
+        ]
+        pieces, off = [], 0
+        while off < end - byte:
+            size = next(n for n in _PIECES if n <= end - byte - off)
+            pieces.append((off, size))
+            off += size
+        fields.append(_Field(byte, end - byte, None, members, pieces))
+        byte = end
+    return fields
+
+
+def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tuple[Any, ...]], str]:
+    """Source of ``encode``/``decode`` for one message, compiled once."""
+    dlc = mc.dlc
+    bits = [_Bits("crc", 0, 8, False), _Bits("counter", 8, 4, False), _Bits("sender", 12, 4, False)]
+    bits += [_Bits(str(i), s.start_bit, s.length_bits, s.signed) for i, s in enumerate(mc.signals)]
+    fields = _layout(dlc, bits)
+    fmt = "<"
+    for f in fields:
+        if f.direct is not None:
+            fmt += _DIRECT_CODES[(f.size, f.direct.signed)]
+        else:
+            fmt += "".join(_DIRECT_CODES[(size, False)] for _, size in f.pieces)
+    codec_struct = struct.Struct(fmt)
+    assert codec_struct.size == dlc
+
+    def raw_name(b: _Bits) -> str:
+        return {"crc": "c", "counter": "(counter & 15)", "sender": "(sender & 15)"}.get(
+            b.key, f"r{b.key}"
+        )
+
+    # ---- encode: clamp + round each payload value, build the fields, CRC, pack
+    params = ", ".join(("counter", "sender", *mc.signal_names))
+    enc = [f"def encode({params}):", "    try:"]
+    for i, s in enumerate(mc.signals):
+        if s.is_integer:
+            x = s.name
+        elif s.offset == 0:
+            x = f"{s.name} / {s.scale!r}"
+        else:
+            x = f"({s.name} - {s.offset!r}) / {s.scale!r}"
+        enc += [
+            f"        x = {x}",
+            f"        if x >= {s.raw_max}: r{i} = {s.raw_max}",
+            f"        elif x <= {s.raw_min}: r{i} = {s.raw_min}",
+            f"        else: r{i} = _round(x)",
+        ]
+    byte_expr: dict[int, str] = {}  # frame byte → expression of its value
+    pack_args: list[str] = []
+    for j, f in enumerate(fields):
+        if f.direct is not None:
+            name = raw_name(f.direct)
+            pack_args.append(name)
+            for k in range(f.size):
+                shifted = f"({name} >> {8 * k})" if k else name
+                byte_expr[f.offset + k] = (
+                    shifted if (f.size == 1 and not f.direct.signed) else f"({shifted} & 255)"
+                )
+            continue
+        terms = []
+        for b in f.members:
+            rel = b.start_bit - 8 * f.offset
+            v = raw_name(b)
+            if b.signed:
+                v = f"({v} & {(1 << b.length_bits) - 1})"
+            terms.append(f"({v} << {rel})" if rel else v)
+        enc.append(f"        w{j} = " + (" | ".join(terms) if terms else "0"))
+        for k in range(f.size):
+            if f.size == 1:
+                byte_expr[f.offset] = f"w{j}"  # the members fill at most this byte
+            else:
+                byte_expr[f.offset + k] = f"((w{j} >> {8 * k}) & 255)" if k else f"(w{j} & 255)"
+        for off, size in f.pieces:
+            pack_args.append(
+                f"((w{j} >> {8 * off}) & {(1 << (8 * size)) - 1})" if len(f.pieces) > 1 else f"w{j}"
+            )
+    enc.append("    except (TypeError, ValueError, OverflowError):")
+    enc.append(f"        raise _ProtocolError(_mc._encode_problem(({params},))) from None")
+    reg = str(mc.crc_start)
+    for byte in range(1, dlc):
+        table = "_TX" if byte == dlc - 1 else "_T"
+        enc.append(f"    c = {table}[{reg} ^ {byte_expr[byte]}]")
+        reg = "c"
+    enc.append(f"    return _pack({', '.join(pack_args)})")
+
+    # ---- decode: unpack the fields (struct checks the length), CRC over the bytes, scale
+    targets: list[str] = []
+    value_of: dict[str, str] = {}
+    run_lines: list[str] = []
+    for j, f in enumerate(fields):
+        if f.direct is not None:
+            name = "crc" if f.direct.key == "crc" else f"r{f.direct.key}"
+            targets.append(name)
+            value_of[f.direct.key] = name
+            continue
+        if len(f.pieces) == 1:
+            targets.append(f"w{j}")
+        else:
+            parts = []
+            for off, _size in f.pieces:
+                targets.append(f"w{j}_{off}")
+                parts.append(f"(w{j}_{off} << {8 * off})" if off else f"w{j}_{off}")
+            run_lines.append(f"    w{j} = " + " | ".join(parts))
+        for b in f.members:
+            rel = b.start_bit - 8 * f.offset
+            expr = (
+                f"((w{j} >> {rel}) & {(1 << b.length_bits) - 1})"
+                if rel
+                else (f"(w{j} & {(1 << b.length_bits) - 1})")
+            )
+            if b.signed:
+                half = 1 << (b.length_bits - 1)
+                expr = f"(({expr} ^ {half}) - {half})"  # two's complement sign extension
+            value_of[b.key] = expr
+    dec = [
+        "def decode(data):",
+        "    try:",
+        f"        {', '.join(targets)}, = _unpack(data)",
+        "    except (_StructError, TypeError):",
+        "        raise _ProtocolError(_mc._dlc_problem(data)) from None",
+        *run_lines,
+    ]
+    reg = str(mc.crc_start)
+    for byte in range(1, dlc):
+        table = "_TX" if byte == dlc - 1 else "_T"
+        dec.append(f"    c = {table}[{reg} ^ data[{byte}]]")
+        reg = "c"
+    out = ["c == crc", value_of["counter"], value_of["sender"]]
+    for i, s in enumerate(mc.signals):
+        raw = value_of[str(i)]
+        if s.is_integer:
+            out.append(raw)
+        elif s.offset == 0:
+            out.append(f"{raw} * {s.scale!r}")
+        else:
+            out.append(f"({raw} * {s.scale!r} + {s.offset!r})")
+    dec.append("    return (" + ", ".join(out) + ",)")
+
+    source = f"# struct {fmt!r}\n" + "\n".join(enc) + "\n\n\n" + "\n".join(dec) + "\n"
+    namespace: dict[str, Any] = {
+        "_T": _crc.TABLE,
+        "_TX": _crc.TABLE_XOROUT,
+        "_round": round,
+        "_pack": codec_struct.pack,
+        "_unpack": codec_struct.unpack,
+        "_StructError": struct.error,
+        "_ProtocolError": ProtocolError,
+        "_mc": mc,
+    }
+    code = compile(source, f"<ballbot_rt codec {mc.name}>", "exec")
+    exec(code, namespace)
+    return namespace["encode"], namespace["decode"], source

@@ -1,0 +1,248 @@
+"""hw_config/ballbot.dbc against the protocol spec (docs/ARCHITECTURE.md), the YAML and constants."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import cantools
+import pytest
+
+from ballbot_rt.config import HwConfig
+from ballbot_rt.protocol import constants
+from ballbot_rt.protocol.codec import Codec, frame_bits
+
+# docs/ARCHITECTURE.md "CAN protocol", transcribed: message → (DLC, {signal: (start, length,
+# signed, scale, unit)}) for the payload signals.
+SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
+    "ESTOP": (3, {"Reason": (16, 8, False, 1, "")}),
+    "SYNC": (2, {}),
+    "IMU_ANGLES": (
+        7,
+        {
+            "Pitch": (16, 16, True, 0.001, "deg"),
+            "Roll": (32, 16, True, 0.001, "deg"),
+            "ImuStatus": (48, 8, False, 1, ""),
+        },
+    ),
+    "IMU_RATES": (
+        6,
+        {"PitchRate": (16, 16, True, 0.01, "deg/s"), "RollRate": (32, 16, True, 0.01, "deg/s")},
+    ),
+}
+for _axis in "XY":
+    SPEC[f"DRIVE_{_axis}_CMD"] = (
+        5,
+        {"Current": (16, 16, True, 0.001, "A"), "Enable": (32, 1, False, 1, "")},
+    )
+    SPEC[f"DRIVE_{_axis}_STATUS"] = (
+        8,
+        {
+            "Position": (16, 24, True, 1, "counts"),
+            "Velocity": (40, 16, True, 0.001, "rad/s"),
+            "DriveState": (56, 2, False, 1, ""),
+            "FaultOvercurrent": (58, 1, False, 1, ""),
+            "FaultOvertemp": (59, 1, False, 1, ""),
+            "FaultEncoder": (60, 1, False, 1, ""),
+            "FaultWatchdog": (61, 1, False, 1, ""),
+            "FaultEstop": (62, 1, False, 1, ""),
+            "FaultUndervoltage": (63, 1, False, 1, ""),
+        },
+    )
+for _node in ("CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y"):
+    SPEC[f"HEARTBEAT_{_node}"] = (3, {"NodeState": (16, 8, False, 1, "")})
+
+TRANSMITTER = {
+    "SYNC": "CONTROLLER",
+    "DRIVE_X_CMD": "CONTROLLER",
+    "DRIVE_Y_CMD": "CONTROLLER",
+    "IMU_ANGLES": "IMU",
+    "IMU_RATES": "IMU",
+    "DRIVE_X_STATUS": "DRIVE_X",
+    "DRIVE_Y_STATUS": "DRIVE_Y",
+}
+
+
+@pytest.fixture(scope="module")
+def db(hw: HwConfig) -> cantools.database.can.Database:
+    return cantools.database.load_file(str(hw.dbc_path), strict=True)
+
+
+def test_loads_in_strict_mode_and_has_the_spec_messages(db) -> None:
+    assert {m.name for m in db.messages} == set(SPEC)
+    assert {n.name for n in db.nodes} == {"CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y"}
+
+
+@pytest.mark.parametrize("name", sorted(SPEC))
+def test_layout_matches_the_spec(db, name: str) -> None:
+    m = db.get_message_by_name(name)
+    dlc, payload = SPEC[name]
+    assert m.length == dlc
+    assert not m.is_extended_frame
+    got = {}
+    for s in m.signals:
+        assert s.byte_order == "little_endian", s.name
+        got[s.name] = (s.start, s.length, s.is_signed, s.scale, s.unit or "")
+    assert got.pop("CRC") == (0, 8, False, 1, "")
+    assert got.pop("Counter") == (8, 4, False, 1, "")
+    assert got.pop("Sender") == (12, 4, False, 1, "")
+    assert got == payload
+    # payload signals are listed in bit order, which is the order encode() takes them
+    starts = [s.start for s in m.signals]
+    assert starts == sorted(starts)
+
+
+@pytest.mark.parametrize("name", sorted(SPEC))
+def test_signal_ranges_are_the_full_raw_range(db, name: str) -> None:
+    # the codec saturates to [min|max]; they must be what the bits can hold
+    for s in db.get_message_by_name(name).signals:
+        lo = -(2 ** (s.length - 1)) if s.is_signed else 0
+        hi = 2 ** (s.length - 1) - 1 if s.is_signed else 2**s.length - 1
+        assert s.minimum == pytest.approx(lo * s.scale), s.name
+        assert s.maximum == pytest.approx(hi * s.scale), s.name
+
+
+def test_transmitters_and_receivers(db, hw: HwConfig) -> None:
+    for name, tx in TRANSMITTER.items():
+        assert db.get_message_by_name(name).senders == [tx]
+    assert set(db.get_message_by_name("ESTOP").senders) == {n.name for n in db.nodes}
+    for node in hw.can.nodes:
+        hb = db.get_message_by_name(constants.heartbeat_message(node))
+        assert hb.senders == [node.upper()]
+    assert db.get_message_by_name("IMU_ANGLES").receivers == {"CONTROLLER"}
+    assert db.get_message_by_name("DRIVE_X_CMD").receivers == {"DRIVE_X"}
+    assert db.get_message_by_name("SYNC").receivers == {"IMU", "DRIVE_X", "DRIVE_Y"}
+
+
+def test_dbc_ids_equal_yaml_defaults(db, hw: HwConfig) -> None:
+    assert {m.name: m.frame_id for m in db.messages} == hw.can.ids
+
+
+def test_heartbeat_ids_follow_the_canopen_convention(hw: HwConfig) -> None:
+    for node, node_id in hw.can.nodes.items():
+        assert hw.can.ids[constants.heartbeat_message(node)] == 0x700 + node_id
+
+
+def test_priorities(hw: HwConfig) -> None:
+    """e-stop < SYNC < commands < sensors < heartbeats (lower id wins arbitration)."""
+    ids = hw.can.ids
+    groups = [
+        ["ESTOP"],
+        ["SYNC"],
+        ["DRIVE_X_CMD", "DRIVE_Y_CMD"],
+        ["IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS"],
+        [n for n in ids if n.startswith("HEARTBEAT_")],
+    ]
+    assert sum(len(g) for g in groups) == len(ids)
+    for higher, lower in itertools.pairwise(groups):
+        assert max(ids[n] for n in higher) < min(ids[n] for n in lower), (higher, lower)
+
+
+def test_e2e_data_ids_distinct_16_bit(db) -> None:
+    data_ids = [m.dbc.attributes["E2EDataID"].value for m in db.messages]
+    assert len(set(data_ids)) == len(data_ids)
+    assert all(0 <= d <= 0xFFFF for d in data_ids)
+    assert db.dbc.attribute_definitions["E2EDataID"].kind == "BO_"
+
+
+def test_cycle_times(db, hw: HwConfig) -> None:
+    period_ms = 1000.0 / hw.control.rate_hz
+    for m in db.messages:
+        if m.name == "ESTOP":
+            assert m.send_type == "Event"
+        elif m.name.startswith("HEARTBEAT_"):
+            assert m.cycle_time == pytest.approx(1000.0 * hw.can.heartbeat_period_s)
+        else:
+            assert m.send_type == "Cyclic"
+            assert m.cycle_time == pytest.approx(period_ms), m.name
+
+
+def test_resolution_fine_enough_for_control(db) -> None:
+    # issue 3: angle resolution ≤ 0.001°, rate ≤ 0.01°/s; current in mA
+    angles = db.get_message_by_name("IMU_ANGLES")
+    rates = db.get_message_by_name("IMU_RATES")
+    for s in ("Pitch", "Roll"):
+        assert angles.get_signal_by_name(s).scale <= 0.001
+    for s in ("PitchRate", "RollRate"):
+        assert rates.get_signal_by_name(s).scale <= 0.01
+    assert db.get_message_by_name("DRIVE_X_CMD").get_signal_by_name("Current").scale <= 0.001
+
+
+def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
+    def sig(msg: str, name: str):
+        return db.get_message_by_name(msg).get_signal_by_name(name)
+
+    # angles beyond the fall detection and the safety limit are still representable
+    for s in ("Pitch", "Roll"):
+        assert sig("IMU_ANGLES", s).maximum > max(hw.sim.fall_tilt_deg, hw.safety.tilt_limit_deg)
+    for s in ("PitchRate", "RollRate"):
+        assert sig("IMU_RATES", s).maximum > 3 * hw.safety.tilt_rate_limit_dps
+    assert sig("DRIVE_X_CMD", "Current").maximum >= hw.limits.max_current_a
+    ball_rate_radps = hw.limits.max_speed_mps / hw.model.r_ball_m
+    assert sig("DRIVE_X_STATUS", "Velocity").maximum > 2 * ball_rate_radps
+    pos = sig("DRIVE_X_STATUS", "Position")
+    revs = pos.maximum / hw.drive.encoder_counts_per_rev
+    assert revs * 2 * math.pi * hw.model.r_ball_m > 100.0  # > 100 m of travel before saturation
+
+
+def test_value_tables_match_constants(db) -> None:
+    def table(msg: str, sig: str) -> dict[int, str]:
+        choices = db.get_message_by_name(msg).get_signal_by_name(sig).choices
+        return {int(k): str(v) for k, v in choices.items()}
+
+    def enum_table(enum_cls) -> dict[int, str]:
+        return {int(e): e.name for e in enum_cls}
+
+    assert table("ESTOP", "Reason") == enum_table(constants.EstopReason)
+    for axis in "XY":
+        assert table(f"DRIVE_{axis}_STATUS", "DriveState") == enum_table(constants.DriveState)
+    for m in db.messages:
+        if m.name.startswith("HEARTBEAT_"):
+            assert table(m.name, "NodeState") == enum_table(constants.NodeState)
+
+
+def test_fault_bits_match_constants(db) -> None:
+    for axis in "XY":
+        m = db.get_message_by_name(f"DRIVE_{axis}_STATUS")
+        faults = [s for s in m.signals if s.name.startswith("Fault")]
+        assert tuple(s.name for s in faults) == constants.FAULT_SIGNALS
+        assert [s.start for s in faults] == list(range(58, 64))
+        assert all(s.length == 1 for s in faults)
+    flags = list(constants.DriveFault)
+    assert len(flags) == len(constants.FAULT_SIGNALS)
+    for i, (flag, sig) in enumerate(zip(flags, constants.FAULT_SIGNALS, strict=True)):
+        assert flag.value == 1 << i
+        assert sig.lower() == "fault" + flag.name.lower()
+
+
+def test_fault_flag_helpers_round_trip() -> None:
+    for value in range(64):
+        bits = constants.fault_bits(value)
+        assert len(bits) == 6
+        assert constants.fault_flags(*bits) == value
+    assert constants.fault_bits(constants.DriveFault.WATCHDOG) == (0, 0, 0, 1, 0, 0)
+
+
+def test_header_constant(db) -> None:
+    for m in db.messages:
+        assert tuple(s.name for s in m.signals[:3]) == constants.HEADER_SIGNALS
+
+
+def test_frame_bits_match_design_budget() -> None:
+    # DESIGN.md §4: an 8-byte standard frame is 111 bits, 135 worst-case stuffed
+    assert frame_bits(8, stuffed=False) == 111
+    assert frame_bits(8) == 135
+    assert frame_bits(0, stuffed=False) == 47
+
+
+def test_bus_load_under_budget(hw: HwConfig) -> None:
+    codec = Codec.from_config(hw)
+    load = codec.bus_load(hw.control.rate_hz, hw.can.heartbeat_period_s, hw.can.bitrate)
+    # per cycle: SYNC 2, IMU 7+6, status 8+8, commands 5+5 bytes; heartbeats 4×3 bytes at 10 Hz
+    per_cycle = sum(frame_bits(n) for n in (2, 7, 6, 8, 8, 5, 5))
+    per_hb = 4 * frame_bits(3)
+    expected = (
+        per_cycle * hw.control.rate_hz + per_hb / hw.can.heartbeat_period_s
+    ) / hw.can.bitrate
+    assert load == pytest.approx(expected)
+    assert load < 0.7

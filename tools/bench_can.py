@@ -1,0 +1,203 @@
+#!/usr/bin/env python3
+"""CAN benchmarks (timing lives here, never in tests).
+
+    .venv/bin/python tools/bench_can.py                 # every section
+    .venv/bin/python tools/bench_can.py codec           # µs per encode/decode, codec vs cantools
+    .venv/bin/python tools/bench_can.py codec-variants  # why the codec packs one int (vs struct)
+
+Sections are the functions registered in ``SECTIONS`` (name → function(args)); the
+simulator's sections (simulator µs per control period, lockstep cycles/s over the virtual
+bus) are added the same way: ``SECTIONS["sim"] = bench_sim``. Each prints its own table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import struct
+import sys
+import timeit
+from collections.abc import Callable
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ballbot_rt.config import HwConfig, load_config
+from ballbot_rt.protocol import crc as crc_mod
+from ballbot_rt.protocol.codec import Codec, MessageCodec
+
+
+def _best_us(stmt: str, env: dict, repeat: int, run_s: float) -> float:
+    """Best-of-``repeat`` µs per call over short runs of ``run_s`` each.
+
+    The minimum of many short runs is the least disturbed estimate on a shared machine
+    (other processes only ever add time).
+    """
+    timer = timeit.Timer(stmt, globals=env)
+    per_call_s = timer.timeit(number=200) / 200
+    number = max(100, int(run_s / max(per_call_s, 1e-9)))
+    return min(timer.repeat(repeat=repeat, number=number)) / number * 1e6
+
+
+def _sample_values(mc: MessageCodec) -> list[float | int]:
+    """Representative non-trivial values (a third of the way up each signal's range)."""
+    out: list[float | int] = []
+    for s in mc.signals:
+        v = s.minimum + (s.maximum - s.minimum) / 3.0
+        out.append(round(v) if s.is_integer else v)
+    return out
+
+
+def bench_codec(args: argparse.Namespace) -> None:
+    cfg: HwConfig = args.cfg
+    codec = Codec.from_config(cfg)
+    db = codec.database
+    print("\n## codec: µs per call (best of", args.repeat, "runs), generated codec vs cantools")
+    print("   cantools encode: encode_message(name, dict) incl. its range checks, *no* CRC;")
+    print("   cantools decode: decode_message(id, data, decode_choices=False)\n")
+    header = (
+        f"{'message':22s} {'dlc':>3s} {'encode':>8s} {'cantools':>9s} {'ratio':>6s}"
+        f" {'decode':>8s} {'cantools':>9s} {'ratio':>6s}"
+    )
+    print(header)
+    print("-" * len(header))
+    totals: dict[str, tuple[float, float]] = {}
+    for mc in codec:
+        values = _sample_values(mc)
+        data = mc.encode(5, 2, *values)
+        names = [f"v{i}" for i in range(len(values))]
+        env = {
+            "enc": mc.encode,
+            "dec": mc.decode,
+            "data": data,
+            **dict(zip(names, values, strict=True)),
+        }
+        sig = {
+            "CRC": data[0],
+            "Counter": 5,
+            "Sender": 2,
+            **dict(zip(mc.signal_names, values, strict=True)),
+        }
+        env |= {"db": db, "name": mc.name, "sig": sig, "fid": mc.frame_id}
+        call = ", ".join(("5", "2", *names))
+        enc_us = _best_us(f"enc({call})", env, args.repeat, args.run_time)
+        dec_us = _best_us("dec(data)", env, args.repeat, args.run_time)
+        ct_enc = _best_us("db.encode_message(name, sig)", env, args.repeat, args.run_time)
+        ct_dec = _best_us(
+            "db.decode_message(fid, data, decode_choices=False)", env, args.repeat, args.run_time
+        )
+        totals[mc.name] = (enc_us, dec_us)
+        print(
+            f"{mc.name:22s} {mc.dlc:3d} {enc_us:8.3f} {ct_enc:9.2f} {ct_enc / enc_us:5.0f}x"
+            f" {dec_us:8.3f} {ct_dec:9.2f} {ct_dec / dec_us:5.0f}x"
+        )
+    sensors = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
+    commands = ("DRIVE_X_CMD", "DRIVE_Y_CMD")
+    controller = (
+        totals["SYNC"][0] + sum(totals[n][1] for n in sensors) + sum(totals[n][0] for n in commands)
+    )
+    plant = (
+        totals["SYNC"][1] + sum(totals[n][0] for n in sensors) + sum(totals[n][1] for n in commands)
+    )
+    period_us = 1e6 / cfg.control.rate_hz
+    print(
+        f"\nper control cycle: controller codec work {controller:.2f} µs"
+        f" (SYNC + 2 commands encoded, 4 sensor frames decoded), simulator side {plant:.2f} µs;"
+        f" period {period_us:.0f} µs at {cfg.control.rate_hz:g} Hz"
+    )
+    load = codec.bus_load(cfg.control.rate_hz, cfg.can.heartbeat_period_s, cfg.can.bitrate)
+    nominal = codec.bus_load(
+        cfg.control.rate_hz, cfg.can.heartbeat_period_s, cfg.can.bitrate, stuffed=False
+    )
+    print(
+        f"bus load at {cfg.control.rate_hz:g} Hz, {cfg.can.bitrate / 1e6:g} Mbit/s:"
+        f" {100 * nominal:.1f} % unstuffed, {100 * load:.1f} % worst-case stuffed"
+    )
+
+
+def bench_codec_variants(args: argparse.Namespace) -> None:
+    """IMU_ANGLES decoded three ways: the design choice behind codec.py, measured."""
+    codec = Codec.from_config(args.cfg)
+    mc = codec["IMU_ANGLES"]
+    data = mc.encode(5, 2, 1.234, -2.5, 1)
+    T, TX, start = crc_mod.TABLE, crc_mod.TABLE_XOROUT, mc.crc_start
+    s_q = struct.Struct("<Q")  # one 64-bit word over the zero-padded frame
+    pad = b"\0" * (8 - mc.dlc)
+    from_bytes = int.from_bytes
+
+    # hand-written equivalents, inlined like the generated code (no helper calls)
+    def dec_int(d: bytes) -> tuple:
+        if len(d) != 7:
+            raise ValueError
+        v = from_bytes(d, "little")
+        c = T[start ^ d[1]]
+        c = T[c ^ d[2]]
+        c = T[c ^ d[3]]
+        c = T[c ^ d[4]]
+        c = T[c ^ d[5]]
+        c = TX[c ^ d[6]]
+        return (
+            c == (v & 255),
+            (v >> 8) & 15,
+            (v >> 12) & 15,
+            ((((v >> 16) & 65535) ^ 32768) - 32768) * 0.001,
+            ((((v >> 32) & 65535) ^ 32768) - 32768) * 0.001,
+            (v >> 48) & 255,
+        )
+
+    def dec_q(d: bytes) -> tuple:
+        if len(d) != 7:
+            raise ValueError
+        (v,) = s_q.unpack(d + pad)
+        c = T[start ^ d[1]]
+        c = T[c ^ d[2]]
+        c = T[c ^ d[3]]
+        c = T[c ^ d[4]]
+        c = T[c ^ d[5]]
+        c = TX[c ^ d[6]]
+        return (
+            c == (v & 255),
+            (v >> 8) & 15,
+            (v >> 12) & 15,
+            ((((v >> 16) & 65535) ^ 32768) - 32768) * 0.001,
+            ((((v >> 32) & 65535) ^ 32768) - 32768) * 0.001,
+            (v >> 48) & 255,
+        )
+
+    assert dec_int(data) == dec_q(data) == mc.decode(data)
+    env = {"a": mc.decode, "b": dec_int, "c": dec_q, "data": data}
+    print("\n## codec variants: IMU_ANGLES decode, µs per call (same result, same CRC)\n")
+    for label, stmt in (
+        (f"struct fields {mc.source.splitlines()[0][9:]} (codec.py, generated)", "a(data)"),
+        ("int.from_bytes + shifts/masks (hand-written)", "b(data)"),
+        ("struct '<Q' over zero-padded frame (hand-written)", "c(data)"),
+    ):
+        print(f"{label:52s} {_best_us(stmt, env, args.repeat, args.run_time):7.3f}")
+
+
+# name → function(args). Other benchmark sections register here (see the module docstring).
+SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {
+    "codec": bench_codec,
+    "codec-variants": bench_codec_variants,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("sections", nargs="*", help=f"any of: {', '.join(SECTIONS)} (default all)")
+    parser.add_argument("--config", default=None, help="hw_config YAML (default: ballbot.yaml)")
+    parser.add_argument("--repeat", type=int, default=200, help="timing runs, best is reported")
+    parser.add_argument("--run-time", type=float, default=0.001, help="seconds per timing run")
+    args = parser.parse_args(argv)
+    unknown = [s for s in args.sections if s not in SECTIONS]
+    if unknown:
+        parser.error(f"unknown section {unknown[0]!r} (choose from {', '.join(SECTIONS)})")
+    args.cfg = load_config(args.config)
+    print(f"python {platform.python_version()} on {platform.machine()}, {platform.platform()}")
+    for name in args.sections or list(SECTIONS):
+        SECTIONS[name](args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

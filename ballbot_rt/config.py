@@ -73,6 +73,11 @@ class ControlConfig:
     current_slew_a_per_s: float = _f(gt=0.0)  # rate limit on the current command
     feedforward: bool = _f(default=False)  # add the plan's τ_ff (Eq. 14)
     current_headroom: float = _f(default=0.8, gt=0.0, le=1.0)  # fraction of max_current_a used
+    # Coulomb friction compensation (control/laws.py): estimate D̂_c [N·m], 0 = off; uses
+    # sgn(θ̇) above the speed, the feedback torque's sign (ramped over the torque) near rest.
+    friction_comp_nm: float = _f(default=0.0, ge=0.0)
+    friction_comp_speed_radps: float = _f(default=0.05, gt=0.0)
+    friction_comp_torque_nm: float = _f(default=1.0, gt=0.0)
 
     @property
     def period_s(self) -> float:
@@ -97,7 +102,7 @@ class SafetyConfig:
     stop_ramp_s: float = _f(default=0.2, gt=0.0)  # STOP ramps current to 0 over this
     # Plausible sensor ranges: beyond them a value is a broken sensor, not a state of the robot
     # (kept inside the wire ranges of ballbot.dbc, ±32.767°, ±327.67 °/s, ±32.767 rad/s).
-    sensor_max_angle_deg: float = _f(default=30.0, gt=0.0)
+    sensor_max_angle_deg: float = _f(default=32.0, gt=0.0)
     sensor_max_rate_dps: float = _f(default=300.0, gt=0.0)
     sensor_max_ball_speed_radps: float = _f(default=30.0, gt=0.0)
 

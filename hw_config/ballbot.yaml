@@ -20,22 +20,34 @@ limits:
 
 control:
   rate_hz: 500.0
+  # Gains: `tools/design_gains.py --write hw_config/ballbot.yaml` (discrete LQR at 500 Hz
+  # with the one-cycle delay, integral action on θ, ±20 % mass/inertia plants, mapped
+  # exactly onto this cascade — see ballbot_rt/control/design.py). The script prints the
+  # eigenvalues and margins at 500 Hz and 1 kHz; tests/control/test_design.py checks them.
   balance:                  # inner PID on e = ℓ sin φ_d − ℓ sin φ  →  τ [N·m/m]
-    kp: 1907.0
-    ki: 0.0
-    kd: 822.0
+    kp: 1158.8
+    ki: 0.0                 # keep 0: θ's integrator already removes offsets
+    kd: 543.44
     integral_limit: 10.0
     derivative_filter_hz: 0.0
+    derivative_on: error    # ℓ cos φ_d φ̇_p − ℓ cos φ φ̇ (gyro rate; no lag along a plan)
   tracking:                 # outer PID on θ_p − θ  →  φ_c [rad/rad]
-    kp: 0.0161
-    ki: 0.0
-    kd: 0.0203
-    integral_limit: 0.02
+    kp: 0.021418
+    ki: 0.0076642
+    kd: 0.02012
+    integral_limit: 0.02    # rad of φ_c (1.1°): covers D_c/k_φ and an IMU bias of ~1°
     derivative_filter_hz: 0.0
+    derivative_on: error    # θ̇_p − θ̇ (encoder velocity)
   phi_c_limit_deg: 3.0      # saturation of the tracking compensation φ_c (Eq. 15)
   current_slew_a_per_s: 2000.0
   feedforward: false        # add the plan's τ_ff (Eq. 14); off on hardware
   current_headroom: 0.8     # the controller uses at most this fraction of max_current_a
+  # Coulomb friction compensation (D_c = 4.39 N·m, Table I): without it the ball hunts in
+  # stick–slip cycles of ~2–3 cm, with it ~±(D_c − this)/k_θ. Keep it below the robot's
+  # real Coulomb friction (identify it first on hardware): here 0.96 D_c.
+  friction_comp_nm: 4.2
+  friction_comp_speed_radps: 0.01   # above: sgn(θ̇); below: blend to the feedback's sign
+  friction_comp_torque_nm: 1.0      # near rest: ramp of the feedback torque's sign
 
 safety:
   tilt_limit_deg: 12.0
@@ -52,7 +64,7 @@ safety:
   arm_hold_s: 0.2
   arm_timeout_s: 5.0
   stop_ramp_s: 0.2
-  sensor_max_angle_deg: 30.0        # |pitch|, |roll| beyond: implausible (IMU broken)
+  sensor_max_angle_deg: 32.0        # |pitch|, |roll| beyond: IMU saturated (wire ±32.767°)
   sensor_max_rate_dps: 300.0        # |body rate| beyond: implausible
   sensor_max_ball_speed_radps: 30.0 # |ball rate| beyond: implausible (≈ 3.2 m/s)
 

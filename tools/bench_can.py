@@ -181,6 +181,13 @@ SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {
     "codec-variants": bench_codec_variants,
 }
 
+# The simulator's sections (tools/bench_sim.py): sim (µs per control period), bus
+# (python-can virtual bus µs per frame), lockstep (cycles/s with a minimal controller).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sim import SIM_SECTIONS  # noqa: E402
+
+SECTIONS.update(SIM_SECTIONS)
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -1,0 +1,345 @@
+"""``ballbot-rt run | balance | check | report``: the on-board program.
+
+    ballbot-rt run --plan FILE [--hw FILE] [--sim] [--lockstep] [--log-dir DIR]
+                   [--fault KIND@T[:ARGS]]… [--hold S] [--settle S] [--[no-]feedforward]
+    ballbot-rt balance [--duration S] [same bus / sim / log options]
+    ballbot-rt check [--hw FILE] [--sim] [--duration S] [--sync] [--json]
+    ballbot-rt report RUN_DIR [--plot PNG] [--json]
+
+Exit codes (DESIGN.md §6): 0 done (also after a SIGINT/SIGTERM controlled stop); 2 bad
+input (one line); 3 the run ended in FAULT (safe stop done, reason printed) — for
+``check``: a node is missing or frames fail their E2E checks; 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..config import load_config
+from ..errors import UsageError
+from .common import EXIT_FAULT, EXIT_OK
+
+RUN_EPILOG = """\
+examples:
+  ballbot-rt run --plan plans/1m_diag.npz --sim              # real time, built-in simulator
+  ballbot-rt run --plan plans/1m_diag.npz --sim --lockstep   # simulated time, reproducible
+  ballbot-rt run --plan plans/1m_diag.npz --sim --lockstep --fault push@8:torque=60
+  ballbot-rt run --plan plans/1m_diag.npz                    # on the robot (socketcan can0)
+
+controller-side fault: stall@T:ms=X[,duration=S] makes the loop thread busy X ms per cycle
+(exercises the overrun budget); every other --fault KIND is injected by the simulator
+(see `ballbot-rt sim --help`). Exit: 0 done, 2 bad input, 3 FAULT (reason printed).
+"""
+
+
+def _nonneg_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite number ≥ 0, got {text!r}")
+    return v
+
+
+def _pos_seconds(text: str) -> float:
+    v = _nonneg_seconds(text)
+    if v <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        cpus = tuple(int(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected CPU numbers like 1 or 2,3, got {text!r}"
+        ) from None
+    if any(c < 0 for c in cpus):
+        raise argparse.ArgumentTypeError(f"CPU numbers must be ≥ 0, got {text!r}")
+    return cpus
+
+
+def _bus_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--hw", metavar="FILE", help="hardware YAML (default hw_config/ballbot.yaml)")
+    p.add_argument(
+        "--sim",
+        action="store_true",
+        help="start the built-in simulator on an in-process virtual bus",
+    )
+    p.add_argument("--interface", help="override can.interface (socketcan, virtual)")
+    p.add_argument("--channel", help="override can.channel (e.g. can0, vcan0)")
+
+
+def _loop_options(p: argparse.ArgumentParser) -> None:
+    _bus_options(p)
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated time, no sleeping, bit-for-bit reproducible (simulator only)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=_pos_seconds,
+        default=1.0,
+        metavar="S",
+        help="--lockstep without --sim (simulator in another process, e.g. over vcan): wait "
+        "at most S wall seconds for a cycle's frames (default 1)",
+    )
+    p.add_argument(
+        "--log-dir", metavar="DIR", default="runs", help="where run dirs go (default: runs)"
+    )
+    p.add_argument("--name", help="run dir name suffix (default: plan name / 'balance')")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND@T[:ARGS]",
+        help="inject a fault (repeatable); see below",
+    )
+    p.add_argument("--seed", type=int, help="simulator seed (default sim.seed)")
+    p.add_argument(
+        "--rt",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="real-time set-up: SCHED_FIFO, mlockall (not with --sim), gc freeze "
+        "(default: on, except with --lockstep)",
+    )
+    p.add_argument("--rt-priority", type=int, default=80, metavar="N", help="SCHED_FIFO prio")
+    p.add_argument("--cpu", type=_cpus, metavar="N[,M]", help="pin the loop thread to CPUs")
+    p.add_argument("--quiet", "-q", action="store_true", help="no status line, no summary")
+    p.add_argument(
+        "--feedforward",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="add the plan's torque τ_ff (Eq. 14) (default: control.feedforward)",
+    )
+
+
+def add_parser(sub: Any) -> None:
+    run = sub.add_parser(
+        "run",
+        help="execute a plan: arm, balance, track, hold, stop",
+        description="Run the fixed-rate controller and execute a plan table "
+        "(INIT → ARMED → BALANCE → TRACK → HOLD → STOP). Writes a run dir with "
+        "telemetry.npz, can.log and summary.json.",
+        epilog=RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run.add_argument("--plan", required=True, metavar="FILE", help="plan .npz (ballbot-plan)")
+    _loop_options(run)
+    run.add_argument(
+        "--hold", type=_nonneg_seconds, default=5.0, metavar="S", help="HOLD time (default 5)"
+    )
+    run.add_argument(
+        "--settle",
+        type=_nonneg_seconds,
+        default=1.0,
+        metavar="S",
+        help="BALANCE time before TRACK starts (default 1)",
+    )
+    run.set_defaults(func=cmd_run)
+
+    bal = sub.add_parser(
+        "balance",
+        help="station keeping without a plan",
+        description="Arm and balance in place for --duration seconds, then stop.",
+        epilog=RUN_EPILOG.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bal.add_argument("--duration", type=_pos_seconds, default=10.0, metavar="S", help="default 10")
+    _loop_options(bal)
+    bal.set_defaults(func=cmd_balance)
+
+    chk = sub.add_parser(
+        "check",
+        help="listen to the bus: nodes present, rates, E2E errors",
+        description="Listen to the CAN bus and report which nodes are present (heartbeats), "
+        "their frame rates and E2E errors. Exit 0 if every node is there and no frame "
+        "failed its checks, else 3.",
+    )
+    _bus_options(chk)
+    chk.add_argument(
+        "--duration", type=_pos_seconds, default=2.0, metavar="S", help="listen S seconds"
+    )
+    chk.add_argument(
+        "--sync",
+        action="store_true",
+        help="send SYNC at the control rate so the cyclic frames appear (drives stay off); "
+        "only when no controller is running",
+    )
+    chk.add_argument("--json", action="store_true", help="machine-readable output")
+    chk.set_defaults(func=cmd_check)
+
+    rep = sub.add_parser(
+        "report",
+        help="summarise a run dir; paper-style figures",
+        description="Summarise a run directory (summary.json, telemetry.npz); --plot writes "
+        "planned vs measured body and ball angles, the floor path, currents and loop timing.",
+    )
+    rep.add_argument("run_dir", metavar="RUN_DIR")
+    rep.add_argument("--plot", metavar="PNG", help="write the figure to PNG")
+    rep.add_argument("--json", action="store_true", help="print summary.json")
+    rep.set_defaults(func=cmd_report)
+
+
+# --- run / balance --------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _run_or_balance(args, mode="run")
+
+
+def cmd_balance(args: argparse.Namespace) -> int:
+    return _run_or_balance(args, mode="balance")
+
+
+def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
+    from ..planner.planfile import load_plan
+    from ..runtime import rtsetup
+    from ..runtime.loop import RunSpec
+    from ..runtime.safety import check_plan_matches_model
+    from ..runtime.session import SessionOptions, run_session, split_faults
+
+    cfg = load_config(args.hw)
+    # --lockstep without --sim: the simulator is another process (``ballbot-rt sim
+    # --lockstep`` over vcan); the loop then waits for each cycle's frames instead of polling.
+    if args.sim and (args.interface or args.channel):
+        raise UsageError("--sim uses an in-process virtual bus: drop --interface/--channel")
+    stalls, sim_faults = split_faults(args.fault, cfg, sim=args.sim)
+    plan = None
+    if mode == "run":
+        plan = load_plan(args.plan, rate_hz=cfg.control.rate_hz, limits=cfg.limits)
+        check_plan_matches_model(plan.meta, cfg, args.plan)
+        spec = RunSpec(
+            plan=plan,
+            settle_s=args.settle,
+            hold_s=args.hold,
+            feedforward=args.feedforward,
+            lockstep=args.lockstep,
+            lockstep_timeout_s=args.lockstep_timeout,
+            stalls=stalls,
+        )
+    else:
+        spec = RunSpec(
+            plan=None,
+            balance_duration_s=args.duration,
+            feedforward=args.feedforward,
+            lockstep=args.lockstep,
+            lockstep_timeout_s=args.lockstep_timeout,
+            stalls=stalls,
+        )
+    # Real time (with or without the simulator) wants the RT set-up; lockstep has no
+    # deadlines. mlockall only on the robot: it would pin this whole process's memory on a
+    # development machine.
+    rt_on = args.rt if args.rt is not None else not args.lockstep
+    rt = (
+        rtsetup.RtOptions(priority=args.rt_priority, cpus=args.cpu, lock_memory=not args.sim)
+        if rt_on
+        else None
+    )
+    tty = sys.stderr.isatty() and not args.quiet
+    opts = SessionOptions(
+        cfg=cfg,
+        spec=spec,
+        mode=mode,
+        plan_path=args.plan if mode == "run" else None,
+        sim=args.sim,
+        sim_faults=sim_faults,
+        seed=args.seed,
+        interface=args.interface,
+        channel=args.channel,
+        log_dir=Path(args.log_dir),
+        run_name=args.name,
+        rt=rt,
+        status=sys.stderr if tty else None,
+    )
+    res = run_session(opts)
+    if not args.quiet:
+        print(format_summary(res.summary, res.run_dir))
+    if res.exit_code == EXIT_FAULT:
+        f = res.summary["fault"]
+        t = f"{f['t_s']:.3f} s" if f["t_s"] is not None else "?"
+        print(f"FAULT at cycle {f['cycle']} (t = {t}): {f['reason']}", file=sys.stderr)
+    return res.exit_code
+
+
+def _fmt(v: Any, fmt: str, unit: str = "") -> str:
+    return (
+        "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:{fmt}}{unit}"
+    )
+
+
+def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
+    timing = s["timing_us"]
+    rtf = s.get("real_time_factor")
+    mode = "lockstep" if s["lockstep"] else "real time"
+    lines = [
+        f"{s['mode']}{' ' + Path(s['plan']).stem if s.get('plan') else ''}: {s['end']} "
+        f"({s['final_state']}) after {s['duration_s']:.2f} s, {s['cycles']} cycles, {mode}"
+        + (f", {rtf:.1f}× real time" if rtf and s["lockstep"] else ""),
+        f"  final position error {_fmt(s['final_position_error_m'], '.4f', ' m')} · "
+        f"max tracking error {_fmt(s['max_tracking_error_m'], '.4f', ' m')} · "
+        f"max tilt {_fmt(s['max_tilt_deg'], '.2f', '°')}"
+        + (f" (plan {s['plan_max_tilt_deg']:.2f}°)" if s.get("plan_max_tilt_deg") else "")
+        + f" · max current {s['max_current_a']:.2f} A (limit {s['current_limit_a']:.1f} A)",
+        f"  overruns {s['overruns']} (skipped {s['skipped_periods']} periods) · "
+        f"wake-up lateness p50/p99 {_fmt(timing['wake_lateness']['p50'], '.0f')}/"
+        f"{_fmt(timing['wake_lateness']['p99'], '.0f')} µs · compute p50/p99 "
+        f"{_fmt(timing['compute']['p50'], '.0f')}/{_fmt(timing['compute']['p99'], '.0f')} µs · "
+        f"bus load {s['bus_load']['load_percent']:.1f} % "
+        f"({s['bus_load']['load_percent_worst']:.1f} % worst case)",
+        f"  run dir {run_dir}",
+    ]
+    return "\n".join(lines)
+
+
+# --- check -------------------------------------------------------------------------------
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from ..runtime.check import check_bus, format_check
+
+    cfg = load_config(args.hw)
+    if args.sim and (args.interface or args.channel):
+        raise UsageError("--sim uses an in-process virtual bus: drop --interface/--channel")
+    report = check_bus(
+        cfg,
+        duration_s=args.duration,
+        sim=args.sim,
+        send_sync=args.sync,
+        interface=args.interface,
+        channel=args.channel,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(format_check(report))
+    return EXIT_OK if report["ok"] else EXIT_FAULT
+
+
+# --- report --------------------------------------------------------------------------------
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from ..runtime.report import load_run, plot_run
+
+    run = load_run(args.run_dir)
+    if args.plot:
+        plot_run(run, Path(args.plot))
+    if args.json:
+        print(json.dumps(run.summary, indent=2, sort_keys=True))
+    else:
+        print(format_summary(run.summary, run.run_dir))
+        if run.summary.get("fault"):
+            f = run.summary["fault"]
+            print(f"  FAULT at cycle {f['cycle']}: {f['reason']}")
+        if args.plot:
+            print(f"  figure {args.plot}")
+    return EXIT_OK

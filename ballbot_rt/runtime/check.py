@@ -1,0 +1,223 @@
+"""``ballbot-rt check``: listen to the bus and say which nodes are there and how healthy.
+
+Passive by default (a controller may be running): every frame is counted by id, decoded
+when the DBC knows it, CRC-checked, its E2E sender compared with ``can.nodes`` and its
+alive counter run through a profile-1 :class:`E2EReceiver` per (message, sender). Nodes
+are *present* when their heartbeat is heard. With ``send_sync`` the check sends SYNC at
+the control rate (no drive commands: the drives stay disabled) so the IMU and drives
+answer with their cyclic frames, which are then also checked against the SYNC counter.
+
+With ``sim`` the built-in simulator runs in real time on an in-process virtual bus, so
+the check can be demonstrated without hardware.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from typing import Any
+
+from ..config import HwConfig
+from ..protocol.bus import open_bus
+from ..protocol.codec import Codec
+from ..protocol.constants import NodeState, heartbeat_message
+from ..protocol.e2e import ACCEPTED, E2EReceiver, E2EStatus
+
+
+def check_bus(
+    cfg: HwConfig,
+    *,
+    duration_s: float,
+    sim: bool = False,
+    send_sync: bool = False,
+    interface: str | None = None,
+    channel: str | None = None,
+) -> dict[str, Any]:
+    codec = Codec.from_config(cfg)
+    if sim:
+        interface, channel = "virtual", f"ballbot-check-{id(cfg)}-{time.monotonic_ns()}"
+    bus = open_bus(cfg.can, interface=interface, channel=channel)
+    closers: list[Any] = [bus]
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    id_to_node = {v: k for k, v in cfg.can.nodes.items()}
+    per_msg: dict[str, dict[str, Any]] = {}
+    rx: dict[tuple[str, int], E2EReceiver] = {}
+    hb_state: dict[str, int] = {}
+    hb_count: dict[str, int] = {}
+    unknown: dict[int, int] = {}
+    sync_counter = -1
+    try:
+        if sim:
+            from ..sim.nodes import SimulatedRobot
+
+            rbus = open_bus(cfg.can, interface="virtual", channel=channel)
+            closers.append(rbus)
+            robot = SimulatedRobot(rbus, cfg, lockstep=False, codec=codec)
+            t = threading.Thread(target=robot.run, args=(stop,), daemon=True)
+            t.start()
+            threads.append(t)
+        sync = codec["SYNC"]
+        me = cfg.can.nodes["controller"]
+        period_ns = round(1e9 / cfg.control.rate_hz)
+        t0 = time.monotonic_ns()
+        end = t0 + int(duration_s * 1e9)
+        next_sync = t0
+        k = 0
+        while True:
+            now = time.monotonic_ns()
+            if now >= end:
+                break
+            if send_sync and now >= next_sync:
+                sync_counter = k & 0xF
+                bus.send(sync.message(sync.encode(k, me)))
+                k += 1
+                next_sync += period_ns
+                if next_sync <= now:  # fell behind: skip whole periods
+                    next_sync += ((now - next_sync) // period_ns + 1) * period_ns
+            wait_ns = min(end, next_sync) - now if send_sync else end - now
+            msg = bus.recv(max(0.0, wait_ns * 1e-9))
+            if msg is None:
+                continue
+            mc = codec.by_id.get(msg.arbitration_id)
+            if mc is None or msg.is_extended_id:
+                unknown[msg.arbitration_id] = unknown.get(msg.arbitration_id, 0) + 1
+                continue
+            st = per_msg.setdefault(
+                mc.name,
+                {"frames": 0, "crc_errors": 0, "wrong_sender": 0, "counter_errors": 0,
+                 "stale": 0, "late": 0, "senders": {}},
+            )  # fmt: skip
+            st["frames"] += 1
+            try:
+                values = mc.decode(msg.data)
+            except Exception:
+                st["crc_errors"] += 1
+                continue
+            crc_ok, counter, sender = values[0], values[1], values[2]
+            if not crc_ok:
+                st["crc_errors"] += 1
+                continue
+            node = id_to_node.get(sender, f"unknown({sender})")
+            st["senders"][node] = st["senders"].get(node, 0) + 1
+            expected = _expected_sender(mc.name, cfg)
+            if expected is not None and sender != expected:
+                st["wrong_sender"] += 1
+                continue
+            key = (mc.name, sender)
+            r = rx.setdefault(key, E2EReceiver(sender, cfg.can.max_delta_counter))
+            status = r.check(True, counter, sender)
+            if status not in ACCEPTED:
+                st["counter_errors" if status is E2EStatus.WRONG_SEQUENCE else "stale"] += 1
+            # A cyclic answer echoes our SYNC: one answering an older SYNC is late (a timing
+            # observation — this checker is not real-time — not an E2E error).
+            if (
+                send_sync
+                and mc.name in _CYCLIC
+                and sync_counter >= 0
+                and (sync_counter - counter) & 0xF not in (0, 1)
+            ):
+                st["late"] += 1
+            if mc.name.startswith("HEARTBEAT_"):
+                hb_state[node] = values[3]
+                hb_count[node] = hb_count.get(node, 0) + 1
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=2.0)
+        for b in closers:
+            with contextlib.suppress(Exception):
+                b.shutdown()
+    elapsed = max(duration_s, 1e-9)
+    nodes = {}
+    for name, node_id in cfg.can.nodes.items():
+        n_hb = hb_count.get(name, 0)
+        frames = sum(s["senders"].get(name, 0) for s in per_msg.values())
+        state = hb_state.get(name)
+        nodes[name] = {
+            "id": node_id,
+            "present": n_hb > 0,
+            "heartbeat_hz": n_hb / elapsed,
+            "frames_per_s": frames / elapsed,
+            "state": NodeState(state).name if state in NodeState._value2member_map_ else state,
+        }
+    messages = {
+        name: {**s, "rate_hz": s["frames"] / elapsed} for name, s in sorted(per_msg.items())
+    }
+    e2e_errors = sum(
+        s["crc_errors"] + s["wrong_sender"] + s["counter_errors"] + s["stale"]
+        for s in per_msg.values()
+    )
+    # The controller's node is expected absent during a check (we are not running one).
+    others = [n for n in nodes if n != "controller"]
+    ok = all(nodes[n]["present"] for n in others) and e2e_errors == 0
+    faulted = [n for n in others if nodes[n]["state"] == "FAULT"]
+    return {
+        "interface": interface or cfg.can.interface,
+        "channel": channel or cfg.can.channel,
+        "duration_s": duration_s,
+        "sync_sent": send_sync,
+        "nodes": nodes,
+        "messages": messages,
+        "unknown_ids": {f"0x{k:03X}": v for k, v in sorted(unknown.items())},
+        "e2e_errors": e2e_errors,
+        "nodes_in_fault": faulted,
+        "ok": ok and not faulted,
+    }
+
+
+_CYCLIC = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
+_SENDER_OF = {
+    "IMU_ANGLES": "imu",
+    "IMU_RATES": "imu",
+    "DRIVE_X_STATUS": "drive_x",
+    "DRIVE_Y_STATUS": "drive_y",
+    "SYNC": "controller",
+    "DRIVE_X_CMD": "controller",
+    "DRIVE_Y_CMD": "controller",
+}
+
+
+def _expected_sender(message: str, cfg: HwConfig) -> int | None:
+    node = _SENDER_OF.get(message)
+    if node is None:
+        for n in cfg.can.nodes:
+            if message == heartbeat_message(n):
+                node = n
+                break
+    return None if node is None else cfg.can.nodes.get(node)
+
+
+def format_check(r: dict[str, Any]) -> str:
+    lines = [
+        f"{r['interface']} {r['channel']}: listened {r['duration_s']:g} s"
+        + (" (sending SYNC)" if r["sync_sent"] else ""),
+        f"  {'node':<11} {'id':>2}  {'present':<7} {'heartbeat':>9}  {'frames/s':>8}  state",
+    ]
+    for name, n in r["nodes"].items():
+        lines.append(
+            f"  {name:<11} {n['id']:>2}  {'yes' if n['present'] else 'NO':<7} "
+            f"{n['heartbeat_hz']:7.1f} Hz  {n['frames_per_s']:8.1f}  {n['state'] or '—'}"
+        )
+    lines.append(f"  {'message':<20} {'rate':>9}  crc  sender  counter  stale  late")
+    for name, m in r["messages"].items():
+        lines.append(
+            f"  {name:<20} {m['rate_hz']:7.1f} Hz {m['crc_errors']:4d} {m['wrong_sender']:7d} "
+            f"{m['counter_errors']:8d} {m['stale']:6d} {m['late']:5d}"
+        )
+    if r["unknown_ids"]:
+        lines.append(
+            "  unknown ids: " + ", ".join(f"{k} ×{v}" for k, v in r["unknown_ids"].items())
+        )
+    verdict = "OK" if r["ok"] else "NOT OK"
+    why = []
+    missing = [n for n, v in r["nodes"].items() if n != "controller" and not v["present"]]
+    if missing:
+        why.append("missing: " + ", ".join(missing))
+    if r["e2e_errors"]:
+        why.append(f"{r['e2e_errors']} E2E errors")
+    if r["nodes_in_fault"]:
+        why.append("in fault: " + ", ".join(r["nodes_in_fault"]))
+    lines.append(f"  {verdict}" + (f" ({'; '.join(why)})" if why else ""))
+    return "\n".join(lines)

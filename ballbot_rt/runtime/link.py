@@ -1,0 +1,354 @@
+"""The controller's CAN node (DESIGN.md §4, docs/ARCHITECTURE.md "CAN protocol").
+
+Per cycle k: :meth:`ControllerLink.send_sync` (counter k mod 16) → the IMU and drives
+answer → :meth:`collect` / :meth:`drain` receive and classify the frames into the reused
+:class:`CycleFrames` → the loop computes → :meth:`send_commands` (``DRIVE_*_CMD`` with the
+same counter). Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
+
+Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATUS``):
+
+1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted;
+2. sender — the configured node id, else ``wrong_sender`` (our own id: ``foreign``);
+3. counter against the stream's last accepted one (:class:`E2EReceiver`, profile 1) — a
+   REPEATED counter is a frozen/stale stream;
+4. counter against this cycle's SYNC (:func:`check_echo`) — only a frame answering *this*
+   SYNC is fresh; one answering an earlier SYNC arrived late (counted in ``frames_late``)
+   and is stale data.
+
+A frame is *fresh* (used for control) when 1–4 pass. The echo proves freshness, so when
+the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
+``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
+re-synchronised on that frame instead of being rejected forever.
+
+Any frame on an id only this controller sends (SYNC, DRIVE_*_CMD, our heartbeat), or any
+frame carrying our sender id, means another node is acting as the controller
+(``foreign``). With ``receive_own_messages`` on, our own frames (``is_rx`` False) are
+skipped.
+
+Hot path: preallocated :class:`can.Message` objects whose ``data`` is overwritten in place,
+the codec's precompiled struct-free encoders, a dict dispatch on the CAN id; the only
+allocations are python-can's per-frame objects and the decoded tuples.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import can
+
+from ..config import HwConfig
+from ..protocol.codec import Codec
+from ..protocol.constants import IMU_STATUS_VALID, heartbeat_message
+from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
+
+#: The cyclic frames of one cycle, in the order of ``CycleFrames.fresh`` and ``valid_mask``.
+CYCLIC_MESSAGES = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
+_CYCLIC_SENDER = ("imu", "imu", "drive_x", "drive_y")
+_ALL_FRESH = (1 << len(CYCLIC_MESSAGES)) - 1
+
+# Dispatch codes (small ints: a dict lookup + an if-chain on the hot path).
+_K_IMU_ANGLES = 0
+_K_IMU_RATES = 1
+_K_DRIVE_X = 2
+_K_DRIVE_Y = 3
+_K_HEARTBEAT = 4
+_K_ESTOP = 5
+_K_OWN = 6  # an id only the controller sends
+
+_TWO_PI = 2.0 * math.pi
+_DEG = math.pi / 180.0
+
+
+class CycleFrames:
+    """What arrived in one cycle (reset by :meth:`ControllerLink.begin_cycle`).
+
+    Sensor values hold the *last fresh* value of each frame (the control law holds them
+    through a missing frame; the safety monitor bounds how long). Angles in radians.
+    """
+
+    __slots__ = (
+        "crc_errors",
+        "dphi_x",
+        "dphi_y",
+        "drive_state_x",
+        "drive_state_y",
+        "dtheta_x",
+        "dtheta_y",
+        "estop_sender",
+        "fault_bits_x",
+        "fault_bits_y",
+        "foreign_id",
+        "foreign_sender",
+        "frames_late",
+        "fresh",
+        "fresh_mask",
+        "heard",
+        "heartbeat_t",
+        "imu_valid",
+        "node_state",
+        "phi_x",
+        "phi_y",
+        "stale",
+        "theta_x",
+        "theta_y",
+        "tx_errors",
+        "unknown_frames",
+        "wrong_sender",
+        "wrong_sender_id",
+    )
+
+    def __init__(self, n_nodes: int) -> None:
+        n = len(CYCLIC_MESSAGES)
+        self.fresh = [False] * n
+        self.stale = [False] * n
+        self.fresh_mask = 0
+        self.phi_x = self.phi_y = 0.0
+        self.dphi_x = self.dphi_y = 0.0
+        self.theta_x = self.theta_y = 0.0
+        self.dtheta_x = self.dtheta_y = 0.0
+        self.imu_valid = False
+        self.drive_state_x = self.drive_state_y = 0
+        self.fault_bits_x = self.fault_bits_y = 0
+        self.heartbeat_t = [-math.inf] * n_nodes  # cycle time of the last heartbeat
+        self.node_state = [-1] * n_nodes
+        self.heard = [False] * n_nodes
+        self.crc_errors = 0
+        self.frames_late = 0
+        self.foreign_id = -1
+        self.foreign_sender = -1
+        self.wrong_sender_id = -1
+        self.wrong_sender = -1
+        self.estop_sender = -1
+        self.tx_errors = 0
+        self.unknown_frames = 0
+
+    @property
+    def all_fresh(self) -> bool:
+        return self.fresh_mask == _ALL_FRESH
+
+    @property
+    def frames_missing(self) -> int:
+        return len(CYCLIC_MESSAGES) - self.fresh_mask.bit_count()
+
+
+class ControllerLink:
+    """The controller node on one python-can bus handle."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec, cfg: HwConfig) -> None:
+        self.bus = bus
+        self.codec = codec
+        nodes = cfg.can.nodes
+        self.node_id = nodes["controller"]
+        self.node_names = tuple(n for n in nodes if n != "controller")
+        self._counts_to_rad = _TWO_PI / cfg.drive.encoder_counts_per_rev
+        self.frames = CycleFrames(len(self.node_names))
+        self.sync_counter = 0
+        self.rx_total = 0
+        self.tx_errors_total = 0
+        self.crc_errors_total = 0
+        self.unknown_total = 0
+        self._recv = bus.recv
+        self._send = bus.send
+
+        self._dispatch: dict[int, tuple[int, Any, int, int]] = {}
+        # cyclic: (kind, codec, expected sender, index)
+        self._rx: list[E2EReceiver] = []
+        for i, name in enumerate(CYCLIC_MESSAGES):
+            mc = codec[name]
+            sender = nodes[_CYCLIC_SENDER[i]]
+            self._rx.append(E2EReceiver(sender, cfg.can.max_delta_counter))
+            self._dispatch[mc.frame_id] = (i, mc, sender, i)
+        for j, node in enumerate(self.node_names):
+            mc = codec[heartbeat_message(node)]
+            self._dispatch[mc.frame_id] = (_K_HEARTBEAT, mc, nodes[node], j)
+        estop = codec["ESTOP"]
+        self._dispatch[estop.frame_id] = (_K_ESTOP, estop, -1, 0)
+        own = ("SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD", heartbeat_message("controller"))
+        for name in own:
+            mc = codec[name]
+            self._dispatch[mc.frame_id] = (_K_OWN, mc, self.node_id, 0)
+
+        self._sync = codec["SYNC"]
+        self._cmd_x = codec["DRIVE_X_CMD"]
+        self._cmd_y = codec["DRIVE_Y_CMD"]
+        self._hb = codec[heartbeat_message("controller")]
+        self._estop = estop
+        self._msg_sync = self._sync.message(bytes(self._sync.dlc))
+        self._msg_cmd_x = self._cmd_x.message(bytes(self._cmd_x.dlc))
+        self._msg_cmd_y = self._cmd_y.message(bytes(self._cmd_y.dlc))
+        self._msg_hb = self._hb.message(bytes(self._hb.dlc))
+        self._msg_estop = estop.message(bytes(estop.dlc))
+        self._hb_counter = 0
+        self._estop_counter = 0
+        self._t = 0.0
+
+    # --- per cycle ------------------------------------------------------------------------
+
+    def begin_cycle(self, cycle: int, t: float) -> None:
+        """Reset the per-cycle fields; ``t`` stamps heartbeats received in this cycle."""
+        f = self.frames
+        fresh = f.fresh
+        stale = f.stale
+        for i in range(len(fresh)):
+            fresh[i] = False
+            stale[i] = False
+        f.fresh_mask = 0
+        f.crc_errors = 0
+        f.frames_late = 0
+        f.foreign_id = -1
+        f.foreign_sender = -1
+        f.wrong_sender_id = -1
+        f.wrong_sender = -1
+        f.estop_sender = -1
+        f.tx_errors = 0
+        f.unknown_frames = 0
+        self.sync_counter = cycle & 0xF
+        self._t = t
+
+    def send_sync(self) -> None:
+        self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
+
+    def send_commands(self, current_x_a: float, current_y_a: float, enable: bool) -> None:
+        en = 1 if enable else 0
+        c = self.sync_counter
+        self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
+        self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
+
+    def send_heartbeat(self, node_state: int) -> None:
+        self._hb_counter = (self._hb_counter + 1) & 0xF
+        self._put(self._msg_hb, self._hb.encode(self._hb_counter, self.node_id, node_state))
+
+    def send_estop(self, reason: int) -> None:
+        self._estop_counter = (self._estop_counter + 1) & 0xF
+        self._put(self._msg_estop, self._estop.encode(self._estop_counter, self.node_id, reason))
+
+    def _put(self, msg: can.Message, data: bytes) -> None:
+        msg.data[:] = data
+        try:
+            self._send(msg)
+        except can.CanError:
+            self.frames.tx_errors += 1
+            self.tx_errors_total += 1
+
+    # --- receiving ------------------------------------------------------------------------
+
+    def drain(self) -> None:
+        """Handle every frame already queued (lockstep: after ``robot.poll()``)."""
+        recv = self._recv
+        handle = self.handle
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            handle(msg)
+
+    def collect(self, deadline_ns: int, now_ns: Any) -> None:
+        """Receive until all cyclic frames of this cycle are fresh or ``deadline_ns``."""
+        recv = self._recv
+        handle = self.handle
+        f = self.frames
+        while f.fresh_mask != _ALL_FRESH:
+            remaining_ns = deadline_ns - now_ns()
+            if remaining_ns <= 0:
+                break
+            msg = recv(remaining_ns * 1e-9)
+            if msg is None:
+                break
+            handle(msg)
+        # Whatever else is already queued (heartbeats, a second copy …) without waiting.
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            handle(msg)
+
+    def handle(self, msg: can.Message) -> None:
+        """Classify one received frame into ``self.frames``."""
+        f = self.frames
+        if not msg.is_rx:  # our own frame reflected (receive_own_messages on)
+            return
+        self.rx_total += 1
+        entry = self._dispatch.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            f.unknown_frames += 1
+            self.unknown_total += 1
+            return
+        kind, mc, expected, index = entry
+        try:
+            values = mc.decode(msg.data)
+        except Exception:  # wrong DLC: a frame we cannot read is a corrupt frame
+            f.crc_errors += 1
+            self.crc_errors_total += 1
+            return
+        if not values[0]:
+            f.crc_errors += 1
+            self.crc_errors_total += 1
+            return
+        sender = values[2]
+        if kind == _K_OWN or sender == self.node_id:
+            if f.foreign_id < 0:
+                f.foreign_id = msg.arbitration_id
+                f.foreign_sender = sender
+            return
+        if kind <= _K_DRIVE_Y:
+            if sender != expected:
+                if f.wrong_sender_id < 0:
+                    f.wrong_sender_id = msg.arbitration_id
+                    f.wrong_sender = sender
+                return
+            counter = values[1]
+            rx = self._rx[index]
+            st = rx.check(True, counter, sender)
+            echo = check_echo(True, counter, sender, expected, self.sync_counter)
+            if st is E2EStatus.REPEATED or echo is not E2EStatus.OK:
+                # A frozen counter, or the answer to an earlier SYNC (late): stale data.
+                f.stale[index] = True
+                if echo is E2EStatus.REPEATED:
+                    f.frames_late += 1
+                return
+            if st is E2EStatus.WRONG_SEQUENCE:  # echo matches: re-synchronise the stream
+                rx.reset()
+                rx.check(True, counter, sender)
+            f.fresh[index] = True
+            f.fresh_mask |= 1 << index
+            if kind == _K_IMU_ANGLES:
+                f.phi_x = values[3] * _DEG
+                f.phi_y = values[4] * _DEG
+                f.imu_valid = bool(values[5] & IMU_STATUS_VALID)
+            elif kind == _K_IMU_RATES:
+                f.dphi_x = values[3] * _DEG
+                f.dphi_y = values[4] * _DEG
+            elif kind == _K_DRIVE_X:
+                f.theta_x = values[3] * self._counts_to_rad
+                f.dtheta_x = values[4]
+                f.drive_state_x = values[5]
+                f.fault_bits_x = _fold_bits(values)
+            else:
+                f.theta_y = values[3] * self._counts_to_rad
+                f.dtheta_y = values[4]
+                f.drive_state_y = values[5]
+                f.fault_bits_y = _fold_bits(values)
+        elif kind == _K_HEARTBEAT:
+            if sender != expected:
+                if f.wrong_sender_id < 0:
+                    f.wrong_sender_id = msg.arbitration_id
+                    f.wrong_sender = sender
+                return
+            f.heartbeat_t[index] = self._t
+            f.node_state[index] = values[3]
+            f.heard[index] = True
+        elif kind == _K_ESTOP and f.estop_sender < 0:
+            f.estop_sender = sender
+
+
+def _fold_bits(values: tuple[Any, ...]) -> int:
+    """Fault bits 6..11 of a decoded DRIVE_*_STATUS into one int (bit 0 = overcurrent)."""
+    return (
+        values[6]
+        | values[7] << 1
+        | values[8] << 2
+        | values[9] << 3
+        | values[10] << 4
+        | values[11] << 5
+    )

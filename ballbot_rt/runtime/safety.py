@@ -1,0 +1,303 @@
+"""Safety monitor: every check the run does each cycle, each with a configured threshold
+(``cfg.safety``) and a named FAULT reason (issue 4 §4).
+
+The monitor is pure bookkeeping: the link fills a :class:`~ballbot_rt.runtime.link.CycleFrames`
+with what arrived this cycle, the loop passes it here with the cycle's timing, and
+:meth:`SafetyMonitor.check` returns ``None`` or the reason string of the first check that
+failed. Counters live in preallocated lists / ring buffers; nothing is allocated per cycle
+unless a check fails (the reason text is built once, on the fault).
+
+Reasons (the part before ``:`` is stable and is what tests and tools match on):
+
+==========================  ===========================================================
+``tilt_limit``              |φ| > ``tilt_limit_deg`` while balancing
+``tilt_rate_limit``         |φ̇| > ``tilt_rate_limit_dps`` while balancing
+``sensor_timeout``          a cyclic frame not received valid for ``sensor_timeout_cycles``
+``stale``                   a cyclic frame repeated / old counter ``stale_limit_cycles`` in a row
+``crc_error_budget``        more than ``crc_error_budget`` CRC errors within one second
+``wrong_sender``            a sensor frame whose E2E sender is not the configured node
+``drive_fault``             drive status reports DriveState=fault or a fault bit
+``imu_invalid``             IMU status "valid" bit cleared after arming
+``heartbeat_timeout``       a node's heartbeat not heard for ``heartbeat_timeout_s``
+``node_fault``              a node's heartbeat reports NodeState=fault
+``estop_received``          another node broadcast an emergency stop
+``overrun_in_a_row``        ``overrun_in_a_row`` consecutive overrunning cycles
+``overrun_rate``            more than ``overrun_per_second`` overruns within one second
+``sensor_invalid_value``    NaN/inf or out of the plausible range (``sensor_max_*``)
+``foreign_command``         a frame on our own ids (SYNC, commands, our heartbeat) or with
+                            our sender id: someone else is driving the motors
+``tracking_error``          |pos − pos_ref| > ``max_tracking_error_m`` in TRACK/HOLD
+==========================  ===========================================================
+
+Plan/model mismatch is refused before the start (:func:`check_plan_matches_model`, a
+:class:`~ballbot_rt.errors.PlanError`, exit 2): a plan is only valid for the model it was
+planned with.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+from ..errors import PlanError
+from .states import State
+
+if TYPE_CHECKING:
+    from ..config import HwConfig
+    from .link import CycleFrames
+
+#: Fault bits of DRIVE_*_STATUS in bit order (bit 0 = FaultOvercurrent), ARCHITECTURE.md.
+DRIVE_FAULT_BIT_NAMES = ("overcurrent", "overtemp", "encoder", "watchdog", "estop", "undervoltage")
+DRIVE_STATE_FAULT = 2
+NODE_STATE_FAULT = 4
+
+#: Relative tolerance for "the plan was made for this model" (the planner stores the exact
+#: floats it used; anything beyond rounding is another robot).
+MODEL_REL_TOL = 1e-6
+
+
+def check_plan_matches_model(plan_meta: dict[str, Any], cfg: HwConfig, plan_path: str) -> None:
+    """Refuse a plan planned for another model (or another rate) than this robot's."""
+    model = plan_meta.get("model")
+    if not isinstance(model, dict):
+        raise PlanError(f"{plan_path}: meta.model missing — cannot check the plan fits this robot")
+    ours = cfg.model.as_dict()
+    for name, value in ours.items():
+        theirs = model.get(name)
+        if not isinstance(theirs, (int, float)) or isinstance(theirs, bool):
+            raise PlanError(f"{plan_path}: meta.model.{name} missing or not a number")
+        if not math.isclose(float(theirs), value, rel_tol=MODEL_REL_TOL, abs_tol=1e-12):
+            raise PlanError(
+                f"{plan_path}: planned for {name}={theirs:g}, this robot has {value:g} "
+                f"({cfg.source}); re-plan with this hw config"
+            )
+    rate = plan_meta.get("rate_hz")
+    if not isinstance(rate, (int, float)) or not math.isclose(
+        float(rate), cfg.control.rate_hz, rel_tol=1e-9
+    ):
+        raise PlanError(
+            f"{plan_path}: planned at rate_hz={rate}, the controller runs at "
+            f"{cfg.control.rate_hz:g} Hz; re-plan with this hw config"
+        )
+
+
+class _Window:
+    """Sum of per-cycle counts over the last ``n`` cycles (ring buffer, O(1) per cycle)."""
+
+    __slots__ = ("_i", "_n", "_ring", "total")
+
+    def __init__(self, n: int) -> None:
+        self._n = max(1, n)
+        self._ring = [0] * self._n
+        self._i = 0
+        self.total = 0
+
+    def push(self, count: int) -> int:
+        i = self._i
+        self.total += count - self._ring[i]
+        self._ring[i] = count
+        self._i = i + 1 if i + 1 < self._n else 0
+        return self.total
+
+
+class SafetyMonitor:
+    """Per-cycle safety checks. One instance per run (counters start at zero)."""
+
+    __slots__ = (
+        "_crc_window",
+        "_heartbeat_timeout_s",
+        "_invalid_run",
+        "_max_angle_rad",
+        "_max_ball_radps",
+        "_max_rate_radps",
+        "_max_track_m",
+        "_names",
+        "_node_names",
+        "_overrun_in_a_row",
+        "_overrun_per_second",
+        "_overrun_run",
+        "_overrun_window",
+        "_stale_limit",
+        "_stale_run",
+        "_tilt_limit_rad",
+        "_tilt_rate_limit_radps",
+        "_timeout_cycles",
+        "crc_budget",
+        "crc_errors_total",
+        "overruns_total",
+    )
+
+    def __init__(self, cfg: HwConfig, message_names: tuple[str, ...], node_names: tuple[str, ...]):
+        s = cfg.safety
+        rate_hz = cfg.control.rate_hz
+        one_second = max(1, round(rate_hz))
+        self._names = message_names
+        self._node_names = node_names
+        self._tilt_limit_rad = math.radians(s.tilt_limit_deg)
+        self._tilt_rate_limit_radps = math.radians(s.tilt_rate_limit_dps)
+        self._timeout_cycles = s.sensor_timeout_cycles
+        self._stale_limit = s.stale_limit_cycles
+        self.crc_budget = s.crc_error_budget
+        self._crc_window = _Window(one_second)
+        self._heartbeat_timeout_s = s.heartbeat_timeout_s
+        self._overrun_in_a_row = s.overrun_in_a_row
+        self._overrun_per_second = s.overrun_per_second
+        self._overrun_window = _Window(one_second)
+        self._max_track_m = s.max_tracking_error_m
+        self._max_angle_rad = math.radians(s.sensor_max_angle_deg)
+        self._max_rate_radps = math.radians(s.sensor_max_rate_dps)
+        self._max_ball_radps = s.sensor_max_ball_speed_radps
+        self._invalid_run = [0] * len(message_names)
+        self._stale_run = [0] * len(message_names)
+        self._overrun_run = 0
+        self.crc_errors_total = 0
+        self.overruns_total = 0
+
+    def check(
+        self,
+        t: float,
+        state: State,
+        f: CycleFrames,
+        *,
+        overrun: bool,
+        tracking_error_m: float,
+    ) -> str | None:
+        """Run every check for this cycle; the first failure's reason, else ``None``.
+
+        Counters are updated before any reason is returned, so the bookkeeping is the same
+        whichever check fires first.
+        """
+        # --- bookkeeping ---------------------------------------------------------------
+        crc_in_window = self._crc_window.push(f.crc_errors)
+        self.crc_errors_total += f.crc_errors
+        over = 1 if overrun else 0
+        overruns_in_window = self._overrun_window.push(over)
+        self.overruns_total += over
+        self._overrun_run = self._overrun_run + 1 if overrun else 0
+        invalid_run = self._invalid_run
+        stale_run = self._stale_run
+        fresh = f.fresh
+        stale = f.stale
+        for i in range(len(invalid_run)):
+            invalid_run[i] = 0 if fresh[i] else invalid_run[i] + 1
+            stale_run[i] = stale_run[i] + 1 if (stale[i] and not fresh[i]) else 0
+        armed = state is not State.INIT  # before arming, nodes may still be booting
+
+        # --- someone else on the bus ----------------------------------------------------
+        if f.foreign_id >= 0:
+            return (
+                f"foreign_command: frame id 0x{f.foreign_id:03X} from sender {f.foreign_sender} "
+                "on an id only this controller sends — another node is driving the motors"
+            )
+        if f.wrong_sender_id >= 0:
+            return (
+                f"wrong_sender: frame id 0x{f.wrong_sender_id:03X} carries sender "
+                f"{f.wrong_sender} (expected the configured node)"
+            )
+        if f.estop_sender >= 0:
+            return f"estop_received: emergency stop from node {f.estop_sender}"
+
+        # --- frame integrity -----------------------------------------------------------
+        if crc_in_window > self.crc_budget:
+            return (
+                f"crc_error_budget: {crc_in_window} CRC errors within 1 s "
+                f"(budget {self.crc_budget})"
+            )
+        if armed:
+            for i in range(len(invalid_run)):
+                if stale_run[i] >= self._stale_limit:
+                    return (
+                        f"stale: {self._names[i]} repeated/old counter for "
+                        f"{stale_run[i]} cycles (limit {self._stale_limit})"
+                    )
+                if invalid_run[i] >= self._timeout_cycles:
+                    return (
+                        f"sensor_timeout: no valid {self._names[i]} for {invalid_run[i]} "
+                        f"cycles (limit {self._timeout_cycles})"
+                    )
+
+        # --- values (of frames that arrived valid this cycle) ----------------------------
+        bad = self._bad_value(f)
+        if bad is not None:
+            return bad
+        if armed and fresh[0] and not f.imu_valid:
+            return "imu_invalid: IMU status reports its data not valid"
+
+        # --- drives and nodes ----------------------------------------------------------
+        if fresh[2] and (f.fault_bits_x or f.drive_state_x == DRIVE_STATE_FAULT):
+            return _drive_reason("drive_x", f.fault_bits_x)
+        if fresh[3] and (f.fault_bits_y or f.drive_state_y == DRIVE_STATE_FAULT):
+            return _drive_reason("drive_y", f.fault_bits_y)
+        hb = f.heartbeat_t
+        node_state = f.node_state
+        for j in range(len(hb)):
+            if armed and t - hb[j] > self._heartbeat_timeout_s:
+                return (
+                    f"heartbeat_timeout: no heartbeat from {self._node_names[j]} for "
+                    f"{t - hb[j]:.3f} s (limit {self._heartbeat_timeout_s:g} s)"
+                )
+            if node_state[j] == NODE_STATE_FAULT:
+                return f"node_fault: {self._node_names[j]} heartbeat reports state=fault"
+
+        # --- timing ----------------------------------------------------------------------
+        if self._overrun_run >= self._overrun_in_a_row:
+            return f"overrun_in_a_row: {self._overrun_run} consecutive cycles overran"
+        if overruns_in_window > self._overrun_per_second:
+            return (
+                f"overrun_rate: {overruns_in_window} overruns within 1 s "
+                f"(limit {self._overrun_per_second})"
+            )
+
+        # --- the robot -------------------------------------------------------------------
+        if (
+            state is State.BALANCE
+            or state is State.TRACK
+            or state is State.HOLD
+            or (state is State.STOP)
+        ):
+            lim = self._tilt_limit_rad
+            if abs(f.phi_x) > lim or abs(f.phi_y) > lim:
+                return (
+                    f"tilt_limit: tilt ({math.degrees(f.phi_x):.2f}°, "
+                    f"{math.degrees(f.phi_y):.2f}°) beyond ±{math.degrees(lim):g}°"
+                )
+            rlim = self._tilt_rate_limit_radps
+            if abs(f.dphi_x) > rlim or abs(f.dphi_y) > rlim:
+                return (
+                    f"tilt_rate_limit: tilt rate ({math.degrees(f.dphi_x):.1f}, "
+                    f"{math.degrees(f.dphi_y):.1f}) °/s beyond ±{math.degrees(rlim):g} °/s"
+                )
+        if (state is State.TRACK or state is State.HOLD) and tracking_error_m > self._max_track_m:
+            return (
+                f"tracking_error: {tracking_error_m:.3f} m from the plan "
+                f"(limit {self._max_track_m:g} m) — plan/model mismatch or obstruction"
+            )
+        return None
+
+    def _bad_value(self, f: CycleFrames) -> str | None:
+        """NaN/inf or implausible values in this cycle's fresh frames.
+
+        Written as ``not (|v| <= limit)``, which is also true for NaN.
+        """
+        fresh = f.fresh
+        amax = self._max_angle_rad
+        if fresh[0] and not (abs(f.phi_x) <= amax and abs(f.phi_y) <= amax):
+            return _value_reason("IMU_ANGLES", f.phi_x, f.phi_y, math.degrees(amax), "°")
+        rmax = self._max_rate_radps
+        if fresh[1] and not (abs(f.dphi_x) <= rmax and abs(f.dphi_y) <= rmax):
+            return _value_reason("IMU_RATES", f.dphi_x, f.dphi_y, math.degrees(rmax), "°/s")
+        bmax = self._max_ball_radps
+        if fresh[2] and not (abs(f.dtheta_x) <= bmax and math.isfinite(f.theta_x)):
+            return _value_reason("DRIVE_X_STATUS", f.theta_x, f.dtheta_x, bmax, "rad/s")
+        if fresh[3] and not (abs(f.dtheta_y) <= bmax and math.isfinite(f.theta_y)):
+            return _value_reason("DRIVE_Y_STATUS", f.theta_y, f.dtheta_y, bmax, "rad/s")
+        return None
+
+
+def _value_reason(name: str, a: float, b: float, limit: float, unit: str) -> str:
+    return f"sensor_invalid_value: {name} = ({a!r}, {b!r}) not finite or beyond ±{limit:g} {unit}"
+
+
+def _drive_reason(axis: str, bits: int) -> str:
+    names = [n for b, n in enumerate(DRIVE_FAULT_BIT_NAMES) if bits >> b & 1]
+    return f"drive_fault: {axis} reports {','.join(names) or 'DriveState=fault'}"

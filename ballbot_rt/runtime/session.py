@@ -1,0 +1,499 @@
+"""One complete run of the controller: buses, simulator, logger, RT set-up, loop, run dir.
+
+:func:`run_session` is what ``ballbot-rt run`` / ``balance`` execute (and what the
+in-process tests call). Order of events:
+
+1. open the controller's bus (kernel filters on socketcan: only the ids it needs) and a
+   second handle on the same channel for ``can.log``;
+2. ``sim``: the simulator on a third handle of an in-process virtual channel — polled by
+   the loop in lockstep, or ``robot.run`` on its own thread in real time;
+3. the run directory, the CAN logger thread, the status-line thread (tty only) — all
+   started *before* the RT set-up so they stay ordinary threads (see :mod:`.rtsetup`);
+4. SIGINT/SIGTERM → controlled STOP; RT set-up; the loop;
+5. always (done, FAULT, interrupt, internal error): stop the helpers, write
+   ``telemetry.npz`` and ``summary.json`` atomically, move ``can.log`` into place.
+
+Exit codes (DESIGN.md §6): 0 the run completed — including a stop requested by
+SIGINT/SIGTERM, which is a controlled stop the operator asked for (``summary.json``
+``end`` says which); 3 it ended in FAULT; 1 internal error (the exception propagates
+after the run dir is written).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import itertools
+import math
+import os
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from ..config import HwConfig, config_to_dict
+from ..errors import UsageError
+from ..protocol.bus import id_filters, open_bus
+from ..protocol.codec import Codec
+from ..protocol.constants import heartbeat_message
+from . import rtsetup
+from .link import CYCLIC_MESSAGES, ControllerLink
+from .loop import ControlLoop, MonotonicClock, RunResult, RunSpec, SimulatedClock, Stall
+from .safety import check_plan_matches_model
+from .states import State
+from .telemetry import (
+    SUMMARY_SCHEMA,
+    TELEMETRY_SCHEMA,
+    CanLogger,
+    Telemetry,
+    column_docs,
+    percentiles_us,
+    state_durations,
+    write_summary,
+    write_telemetry,
+)
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_FAULT = 3
+
+GIL_SWITCH_INTERVAL_S = 100e-6
+SIM_SENSOR_DEADLINE_FRACTION = 0.8
+
+_channel_numbers = itertools.count(1)
+
+
+@dataclass
+class SessionOptions:
+    cfg: HwConfig
+    spec: RunSpec
+    mode: str = "run"  # "run" (plan) or "balance"
+    plan_path: str | None = None
+    sim: bool = False
+    sim_faults: Sequence[str] = ()
+    seed: int | None = None
+    interface: str | None = None
+    channel: str | None = None
+    log_dir: Path = Path("runs")
+    run_name: str | None = None
+    rt: rtsetup.RtOptions | None = None
+    status: TextIO | None = None  # live status line (a tty), None = off
+    install_signal_handlers: bool = True
+    # sim only: run the real-time loop logic on this clock with the simulator polled
+    # inline (not on its own thread). SimulatedClock: deterministic timing tests;
+    # MonotonicClock: the benchmark's compute time without GIL contention.
+    clock: SimulatedClock | MonotonicClock | None = None
+
+
+@dataclass
+class SessionResult:
+    run_dir: Path
+    summary: dict[str, Any]
+    result: RunResult
+    exit_code: int
+    robot: Any = None  # the SimulatedRobot (truth for tests), None on a real bus
+    telemetry: Telemetry | None = None
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_stall(text: str) -> Stall:
+    """``stall@T:ms=X[,duration=S][,every=N]`` (controller-side fault) → :class:`Stall`."""
+    head, _, args = text.partition(":")
+    _, _, at_text = head.partition("@")
+    syntax = "expected stall@T:ms=X[,duration=S][,every=N] with T ≥ 0, X > 0, S > 0, N ≥ 1"
+    try:
+        at = float(at_text) if at_text.strip() else 0.0
+        kv = dict(part.split("=", 1) for part in args.split(",") if part.strip())
+        ms = float(kv.pop("ms"))
+        duration = float(kv.pop("duration", "inf"))
+        every = int(kv.pop("every", "1"))
+    except (ValueError, KeyError):
+        raise UsageError(f"--fault {text!r}: {syntax}") from None
+    if kv:
+        raise UsageError(f"--fault {text!r}: unknown argument {next(iter(kv))!r} for stall")
+    if not (math.isfinite(at) and at >= 0 and math.isfinite(ms) and ms > 0 and duration > 0):
+        raise UsageError(f"--fault {text!r}: {syntax}")
+    if every < 1:
+        raise UsageError(f"--fault {text!r}: {syntax}")
+    return Stall(at_s=at, ms=ms, until_s=at + duration, every=every)
+
+
+def split_faults(
+    texts: Sequence[str], cfg: HwConfig, *, sim: bool
+) -> tuple[tuple[Stall, ...], tuple[str, ...]]:
+    """Controller-side stalls vs simulator faults; all validated before anything starts."""
+    stalls: list[Stall] = []
+    sim_faults: list[str] = []
+    for text in texts:
+        kind = text.strip().split("@", 1)[0].split(":", 1)[0].strip().lower()
+        if kind == "stall":
+            stalls.append(parse_stall(text))
+            continue
+        if not sim:
+            raise UsageError(
+                f"--fault {text!r}: {kind} is injected by the simulator; add --sim "
+                "(only 'stall' works on a real bus)"
+            )
+        from ..sim.faults import parse_fault
+
+        parse_fault(text, cfg)  # UsageError with the details on a bad spec
+        sim_faults.append(text)
+    return tuple(stalls), tuple(sim_faults)
+
+
+def make_run_dir(log_dir: Path | str, name: str) -> Path:
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    for n in itertools.count(1):
+        d = log_dir / (f"{stamp}-{name}" if n == 1 else f"{stamp}-{name}-{n}")
+        try:
+            d.mkdir()
+        except FileExistsError:
+            continue
+        return d
+    raise AssertionError("unreachable")
+
+
+def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
+    """Bus load of the cycle schedule from the DLCs (classic CAN, 11-bit ids).
+
+    Bits of a data frame with n bytes: 47 + 8n nominal (SOF…EOF + 3 bit intermission);
+    worst-case bit stuffing adds ⌊(34 + 8n − 1)/4⌋ (the 34 + 8n bits SOF…CRC are stuffed).
+    An 8-byte frame: 111 nominal, 135 worst case (DESIGN.md §4).
+    """
+
+    def bits(n: int) -> tuple[int, int]:
+        nominal = 47 + 8 * n
+        return nominal, nominal + (34 + 8 * n - 1) // 4
+
+    per_cycle = ("SYNC", *CYCLIC_MESSAGES, "DRIVE_X_CMD", "DRIVE_Y_CMD")
+    rate = cfg.control.rate_hz
+    nom = worst = 0
+    frames = []
+    for name in per_cycle:
+        mc = codec[name]
+        b_nom, b_worst = bits(mc.dlc)
+        nom += b_nom
+        worst += b_worst
+        frames.append({"name": name, "dlc": mc.dlc, "bits": b_nom, "bits_worst": b_worst})
+    hb_per_s = len(cfg.can.nodes) / cfg.can.heartbeat_period_s
+    hb_bits = bits(codec[heartbeat_message("controller")].dlc)
+    bitrate = cfg.can.bitrate
+    load_nom = (nom * rate + hb_per_s * hb_bits[0]) / bitrate
+    load_worst = (worst * rate + hb_per_s * hb_bits[1]) / bitrate
+    return {
+        "rate_hz": rate,
+        "bitrate": bitrate,
+        "frames_per_cycle": len(per_cycle),
+        "bits_per_cycle": nom,
+        "bits_per_cycle_worst": worst,
+        "cycle_time_us": nom / bitrate * 1e6,
+        "cycle_time_us_worst": worst / bitrate * 1e6,
+        "heartbeats_per_s": hb_per_s,
+        "load_percent": 100.0 * load_nom,
+        "load_percent_worst": 100.0 * load_worst,
+        "frames": frames,
+    }
+
+
+class _StatusLine(threading.Thread):
+    """Live one-line status on a terminal, read from the telemetry buffers (never the loop)."""
+
+    def __init__(self, out: TextIO, tel: Telemetry, period_s: float = 0.25) -> None:
+        super().__init__(name="ballbot-status", daemon=True)
+        self._out = out
+        self._tel = tel
+        self._period_s = period_s
+        self.stop_event = threading.Event()
+        self.overruns = 0
+
+    def run(self) -> None:
+        while not self.stop_event.wait(self._period_s):
+            self._print()
+        self._print()
+        self._out.write("\n")
+        self._out.flush()
+
+    def _print(self) -> None:
+        n = self._tel.n
+        if n == 0:
+            return
+        a = self._tel.views
+        i = n - 1
+        state = State(a["state"][i]).name
+        tilt = math.degrees(max(abs(a["phi_x"][i]), abs(a["phi_y"][i])))
+        lo = max(0, n - 500)
+        late = self._tel.column("lateness_ns")[lo:n]
+        late_us = float(late.max()) / 1e3 if late.size else 0.0
+        skipped = int(np.count_nonzero(self._tel.column("skipped_periods")[:n]))
+        self._out.write(
+            f"\r{state:<7} t={a['t'][i]:7.2f}s pos=({a['pos_x'][i]:+.3f},{a['pos_y'][i]:+.3f}) m "
+            f"tilt={tilt:4.2f}° I=({a['current_cmd_x'][i]:+5.2f},{a['current_cmd_y'][i]:+5.2f}) A "
+            f"late≤{late_us:6.0f}µs overruns={skipped}   "
+        )
+        self._out.flush()
+
+
+def run_session(opts: SessionOptions) -> SessionResult:
+    cfg = opts.cfg
+    spec = opts.spec
+    if spec.plan is not None:  # a plan is only valid for the model and rate it was made for
+        check_plan_matches_model(spec.plan.meta, cfg, opts.plan_path or "plan")
+    if opts.sim and not spec.lockstep and opts.clock is None:
+        # The in-process simulator is a Python thread sharing the GIL: it answers a SYNC
+        # in ≈ 0.3 ms, up to ≈ 1 ms on a loaded machine — later than the robot's IMU and
+        # drives. Give it SIM_SENSOR_DEADLINE_FRACTION of the period (recorded in
+        # summary.json config.safety); the robot's own deadline is used everywhere else.
+        frac = max(cfg.safety.sensor_deadline_fraction, SIM_SENSOR_DEADLINE_FRACTION)
+        cfg = dataclasses.replace(
+            cfg, safety=dataclasses.replace(cfg.safety, sensor_deadline_fraction=frac)
+        )
+        opts = dataclasses.replace(opts, cfg=cfg)
+    codec = Codec.from_config(cfg)
+    if opts.sim:
+        interface = "virtual"
+        channel = opts.channel or f"ballbot-sim-{os.getpid()}-{next(_channel_numbers)}"
+    else:
+        interface = opts.interface
+        channel = opts.channel
+    wanted = [codec[n].frame_id for n in CYCLIC_MESSAGES]
+    wanted += [codec[heartbeat_message(n)].frame_id for n in cfg.can.nodes]
+    wanted += [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD")]
+    iface_eff = interface or cfg.can.interface
+    filters = id_filters(wanted) if iface_eff == "socketcan" else None
+    bus = open_bus(cfg.can, interface=interface, channel=channel, can_filters=filters)
+    closers: list[Any] = [bus]
+    robot = None
+    sim_thread: threading.Thread | None = None
+    sim_stop = threading.Event()
+    logger: CanLogger | None = None
+    status: _StatusLine | None = None
+    old_handlers: dict[int, Any] = {}
+    steps: list[rtsetup.RtStep] = []
+    result: RunResult | None = None
+    error: BaseException | None = None
+    run_dir: Path | None = None
+    log_error: str | None = None
+    tel = Telemetry(spec.capacity(cfg))
+    link = ControllerLink(bus, codec, cfg)
+    try:
+        log_bus = open_bus(cfg.can, interface=interface, channel=channel)
+        closers.append(log_bus)
+        if opts.sim:
+            from ..sim.nodes import SimulatedRobot
+
+            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel)
+            closers.append(robot_bus)
+            robot = SimulatedRobot(
+                robot_bus,
+                cfg,
+                # With a SimulatedClock the simulator is polled like in lockstep (its time
+                # advances one period per SYNC) while the loop runs its real-time logic.
+                lockstep=spec.lockstep or opts.clock is not None,
+                faults=opts.sim_faults,
+                seed=opts.seed,
+                codec=codec,
+            )
+        name = opts.run_name or (Path(opts.plan_path).stem if opts.plan_path else opts.mode)
+        run_dir = make_run_dir(opts.log_dir, name)
+        chan_name = str(channel or cfg.can.channel)
+        logger = CanLogger(log_bus, run_dir / "can.log", chan_name)
+        clock: Any = None if spec.lockstep else (opts.clock or MonotonicClock())
+        polled = spec.lockstep or opts.clock is not None
+        poll = robot.poll if (robot is not None and polled) else None
+        loop = ControlLoop(cfg, link, spec, tel, poll=poll, clock=clock)
+        if robot is not None and poll is None:
+            sim_thread = threading.Thread(
+                target=robot.run, args=(sim_stop,), name="ballbot-sim", daemon=True
+            )
+            sim_thread.start()
+        if opts.status is not None:
+            status = _StatusLine(opts.status, tel)
+            status.start()
+        if opts.install_signal_handlers and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old_handlers[sig] = signal.signal(
+                    sig, lambda signum, _frame: loop.request_stop(signal.Signals(signum).name)
+                )
+        if not spec.lockstep:
+            # Threads waiting in recv() get the GIL back only at the interpreter's switch
+            # interval (5 ms by default: 2.5 periods at 500 Hz) while another thread (the
+            # in-process simulator, the CAN logger) runs Python code.
+            steps.append(rtsetup.set_switch_interval(GIL_SWITCH_INTERVAL_S))
+        if opts.rt is not None:
+            steps += rtsetup.apply(opts.rt)
+            helpers = [("canlog", logger.native_id)]
+            if sim_thread is not None:
+                helpers.insert(0, ("sim", sim_thread.native_id))
+            if status is not None:
+                helpers.append(("status", status.native_id))
+            steps += rtsetup.helper_threads(helpers, opts.rt.priority)
+            for s in steps:
+                if not s.ok and "not requested" not in s.detail:
+                    print(f"warning: real-time set-up: {s.name} {s.detail}", file=sys.stderr)
+        try:
+            result = loop.run()
+        finally:
+            rtsetup.restore(steps)
+    except BaseException as exc:  # written up below, re-raised after the run dir is complete
+        error = exc
+    finally:
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
+        if status is not None:
+            status.stop_event.set()
+            status.join(timeout=1.0)
+        if sim_thread is not None:
+            sim_stop.set()
+            sim_thread.join(timeout=2.0)
+        if logger is not None:
+            try:
+                logger.stop()
+            except Exception as exc:  # the run's other files still get written
+                log_error = f"can.log not written: {type(exc).__name__}: {exc}"
+                print(f"warning: {log_error}", file=sys.stderr)
+    if run_dir is None:  # failed before anything was started: nothing to write
+        for b in closers:
+            with contextlib.suppress(Exception):
+                b.shutdown()
+        assert error is not None
+        raise error
+    if result is None:
+        result = RunResult(
+            cycles=tel.n,
+            state=State.FAULT,
+            end_reason="internal_error",
+            fault_reason=f"internal_error: {type(error).__name__}: {error}",
+            fault_cycle=tel.n,
+            final_position_error_m=math.nan,
+            overruns=int(np.count_nonzero(tel.column("skipped_periods"))),
+            skipped_periods=int(tel.column("skipped_periods").sum()),
+            wall_s=math.nan,
+        )
+    summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
+    summary["can_log"] = log_error or "can.log"
+    summary["frames"]["logged"] = logger.frames if logger is not None else 0
+    arrays = tel.arrays()
+    meta = {
+        "schema": TELEMETRY_SCHEMA,
+        "rate_hz": cfg.control.rate_hz,
+        "lockstep": spec.lockstep,
+        "sim": opts.sim,
+        "mode": opts.mode,
+        "plan": opts.plan_path,
+        "cyclic_messages": list(CYCLIC_MESSAGES),
+        "states": [s.name for s in State],
+        "columns": column_docs(),
+    }
+    try:
+        write_telemetry(run_dir / "telemetry.npz", arrays, meta)
+        write_summary(run_dir / "summary.json", summary)
+    finally:
+        for b in closers:
+            with contextlib.suppress(Exception):
+                b.shutdown()
+    if error is not None:
+        raise error
+    code = EXIT_FAULT if result.state is State.FAULT else EXIT_OK
+    return SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
+
+
+def build_summary(
+    opts: SessionOptions,
+    result: RunResult,
+    tel: Telemetry,
+    codec: Codec,
+    link: ControllerLink,
+    steps: list[rtsetup.RtStep],
+    robot: Any,
+    channel: str | None,
+) -> dict[str, Any]:
+    cfg = opts.cfg
+    spec = opts.spec
+    a = tel.arrays()
+    n = tel.n
+    period_s = cfg.control.period_s
+    state = a["state"]
+    balancing = (state >= State.BALANCE) & (state <= State.STOP)
+    tracking = (state == State.TRACK) | (state == State.HOLD)
+    err = np.hypot(*(a["pos"] - a["pos_ref"]).T) if n else np.zeros(0)
+    tilt_deg = np.degrees(np.abs(a["phi"])).max(axis=1) if n else np.zeros(0)
+    limit_a = cfg.control.current_headroom * cfg.limits.max_current_a
+    plan = spec.plan
+    sim_s = n * period_s
+    wall = result.wall_s
+    summary: dict[str, Any] = {
+        "schema": SUMMARY_SCHEMA,
+        "mode": opts.mode,
+        "plan": opts.plan_path,
+        "hw_config": cfg.source,
+        "sim": opts.sim,
+        "lockstep": spec.lockstep,
+        "channel": channel or cfg.can.channel,
+        "interface": "virtual" if opts.sim else (opts.interface or cfg.can.interface),
+        "sim_faults": list(opts.sim_faults),
+        "stalls": [vars(s) for s in spec.stalls],
+        "seed": opts.seed if opts.seed is not None else cfg.sim.seed,
+        "end": result.end_reason,
+        "final_state": result.state.name,
+        "fault": (
+            {
+                "reason": result.fault_reason,
+                "cycle": result.fault_cycle,
+                "t_s": float(a["t"][result.fault_cycle]) if 0 <= result.fault_cycle < n else None,
+            }
+            if result.state is State.FAULT
+            else None
+        ),
+        "cycles": n,
+        "duration_s": float(a["t"][-1]) if n else 0.0,
+        "overruns": result.overruns,
+        "skipped_periods": result.skipped_periods,
+        "final_position_error_m": result.final_position_error_m,
+        "max_tracking_error_m": float(err[tracking].max()) if tracking.any() else None,
+        "max_tilt_deg": float(tilt_deg[balancing].max()) if balancing.any() else None,
+        "plan_max_tilt_deg": float(np.degrees(np.abs(plan.phi)).max()) if plan else None,
+        "max_current_a": float(np.abs(a["current_cmd"]).max()) if n else 0.0,
+        "current_limit_a": limit_a,
+        "final_position_m": a["pos"][-1].tolist() if n else None,
+        "state_durations_s": state_durations(state, period_s),
+        # lockstep runs on simulated time: its wall-clock columns are 0, not measurements
+        "timing_us": {
+            "wake_lateness": percentiles_us(a["lateness_ns"][: 0 if spec.lockstep else n]),
+            "collect": percentiles_us(a["collect_ns"][: 0 if spec.lockstep else n]),
+            "compute": percentiles_us(a["compute_ns"][: 0 if spec.lockstep else n]),
+            "note": "lockstep: simulated time, see real_time_factor" if spec.lockstep else "",
+        },
+        "frames": {
+            "received": link.rx_total,
+            "late": int(a["frames_late"].sum()),
+            "missing": int(a["frames_missing"].sum()),
+            "crc_errors": link.crc_errors_total,
+            "unknown": link.unknown_total,
+            "tx_errors": link.tx_errors_total,
+        },
+        "bus_load": bus_load(codec, cfg),
+        "rt_setup": [s.as_dict() for s in steps],
+        "wall_s": wall,
+        "real_time_factor": (sim_s / wall) if wall and math.isfinite(wall) and wall > 0 else None,
+        "settle_s": spec.settle_s,
+        "hold_s": spec.hold_s,
+        "feedforward": (cfg.control.feedforward if spec.feedforward is None else spec.feedforward),
+        "config": config_to_dict(cfg),
+    }
+    if robot is not None:
+        r = cfg.model.r_ball_m
+        summary["sim_truth"] = {
+            "position_m": [pl.position_m(r) for pl in robot.plant.planes],
+            "fallen": bool(robot.fallen),
+            "drives_enabled": [bool(d.enabled) for d in robot.drives],
+            "stats": dict(robot.stats),
+        }
+    return summary

@@ -1,0 +1,245 @@
+"""Run telemetry (DESIGN.md §6): preallocated per-cycle buffers, the CAN log, the run dir.
+
+* :class:`Telemetry` — one row per cycle, preallocated numpy columns sized before the
+  loop starts; the loop writes plain floats/ints by index through memoryviews (no
+  allocation, no I/O). After the run :meth:`Telemetry.arrays` gives the DESIGN.md §6
+  arrays ((N, 2) columns (x, y) for per-plane quantities), N = cycles run.
+* :class:`CanLogger` — ``can.log`` in candump format (python-can's
+  :class:`can.CanutilsLogWriter`), fed by a :class:`can.Notifier` thread reading a
+  *second* bus handle on the same channel: the logging never runs on the loop thread.
+* :func:`write_run_dir` — ``telemetry.npz`` and ``summary.json``, each written atomically
+  (temp file in the same directory, fsync, ``os.replace``).
+
+Timing columns (``lateness_ns``, ``collect_ns``, ``compute_ns``) are wall-clock
+measurements. In lockstep mode they are recorded as 0 — lockstep runs on simulated time
+and its telemetry is bit-for-bit reproducible in *every* column; the wall-clock speed of a
+lockstep run is in ``summary.json`` (``wall_s``, ``real_time_factor``), not the telemetry.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .states import State
+
+TELEMETRY_SCHEMA = "ballbot-telemetry/1"
+SUMMARY_SCHEMA = "ballbot-run/1"
+
+# name → (dtype, unit/meaning). Per-plane quantities are stored as two 1-D columns
+# NAME_x / NAME_y while running and joined into (N, 2) on save.
+PLANE_COLUMNS: dict[str, tuple[str, str]] = {
+    "phi": ("f8", "rad, measured body angle (IMU pitch/roll)"),
+    "dphi": ("f8", "rad/s, measured body rate"),
+    "theta": ("f8", "rad, measured ball angle relative to the body (encoder)"),
+    "dtheta": ("f8", "rad/s, measured ball rate"),
+    "pos": ("f8", "m, floor position r(θ+φ) relative to the start of the run"),
+    "phi_ref": ("f8", "rad, commanded body angle φ_d = φ_p + φ_c (Eq. 15)"),
+    "phi_c": ("f8", "rad, tracking compensation φ_c (Eq. 15)"),
+    "theta_ref": ("f8", "rad, ball-angle reference θ_p (plan + offset)"),
+    "pos_ref": ("f8", "m, floor-position reference"),
+    "current_cmd": ("f8", "A, current command sent to the drive"),
+    "drive_state": ("i1", "DriveState reported by the drive (0 off, 1 on, 2 fault)"),
+}
+SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
+    "t": ("f8", "s, cycle time (nominal deadline since the first cycle; simulated in lockstep)"),
+    "state": ("i1", "State (0 INIT 1 ARMED 2 BALANCE 3 TRACK 4 HOLD 5 STOP 6 FAULT)"),
+    "enable": ("i1", "1 if the drives were commanded enabled"),
+    "valid_mask": ("u1", "bit i: cyclic frame i valid this cycle (see meta.cyclic_messages)"),
+    "lateness_ns": ("i8", "ns, wake-up lateness after the deadline (0 in lockstep)"),
+    "collect_ns": ("i8", "ns, SYNC sent → all frames in or sensor deadline (0 in lockstep)"),
+    "compute_ns": ("i8", "ns, frames in → commands sent: safety, control, encode (0 in lockstep)"),
+    "skipped_periods": ("i4", "periods skipped after this cycle (overrun)"),
+    "frames_late": ("i2", "cyclic frames of an earlier cycle received this cycle"),
+    "frames_missing": ("i2", "cyclic frames not received valid by the sensor deadline"),
+    "crc_errors": ("i2", "frames with a bad CRC this cycle"),
+}
+
+
+class Telemetry:
+    """Preallocated per-cycle telemetry (one row per cycle, ``capacity`` rows)."""
+
+    def __init__(self, capacity: int) -> None:
+        if capacity <= 0:
+            raise ValueError("telemetry capacity must be positive")
+        self.capacity = capacity
+        self.n = 0  # rows recorded
+        self._arrays: dict[str, np.ndarray] = {}
+        for name, (dtype, _) in SCALAR_COLUMNS.items():
+            self._arrays[name] = np.zeros(capacity, dtype=dtype)
+        for name, (dtype, _) in PLANE_COLUMNS.items():
+            for axis in ("x", "y"):
+                self._arrays[f"{name}_{axis}"] = np.zeros(capacity, dtype=dtype)
+        # Touch every page now (np.zeros may map lazily): no page faults inside the loop.
+        for a in self._arrays.values():
+            a.fill(0)
+        self.views: dict[str, memoryview] = {k: memoryview(v) for k, v in self._arrays.items()}
+
+    def column(self, name: str) -> np.ndarray:
+        """The recorded part of one raw column (``phi_x``, ``t``, …)."""
+        return self._arrays[name][: self.n]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """DESIGN.md §6 arrays of the recorded rows (copies; (N, 2) for per-plane columns)."""
+        n = self.n
+        out: dict[str, np.ndarray] = {}
+        for name in SCALAR_COLUMNS:
+            out[name] = self._arrays[name][:n].copy()
+        for name in PLANE_COLUMNS:
+            out[name] = np.column_stack(
+                (self._arrays[f"{name}_x"][:n], self._arrays[f"{name}_y"][:n])
+            )
+        return out
+
+
+def column_docs() -> dict[str, str]:
+    return {k: v[1] for k, v in {**SCALAR_COLUMNS, **PLANE_COLUMNS}.items()}
+
+
+# --- atomic files -----------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temp path next to ``path``; on success fsync it and ``os.replace`` it."""
+    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_telemetry(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, meta=np.array(json.dumps(meta, sort_keys=True)))
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    text = json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def _jsonable(v: Any) -> Any:
+    """JSON-safe copy: numpy scalars → Python, non-finite floats → None."""
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def load_telemetry(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read a run's ``telemetry.npz`` (no pickles) → (arrays, meta)."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "meta"}
+        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    return arrays, meta
+
+
+# --- CAN log ----------------------------------------------------------------------------
+
+
+class CanLogger:
+    """``can.log`` (candump format) from a second bus handle, on its own (non-RT) thread.
+
+    python-can's :class:`can.CanutilsLogWriter` formats the lines; a plain reader thread
+    feeds it (not :class:`can.Notifier`, whose ``stop`` closes the writer before the
+    frames still queued on the handle could be written). The file is written to
+    ``can.log.tmp-XXXX`` while running and moved into place by :meth:`stop`, so a reader
+    never sees a half-written log under the final name; every frame the handle received
+    is in it.
+    """
+
+    BATCH_S = 0.05
+
+    def __init__(self, bus: Any, path: Path, channel_name: str) -> None:
+        import can
+
+        self.path = path
+        self._bus = bus
+        fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
+        # candump lines are "(ts) CHANNEL ID#DATA": the channel must be one word.
+        self._writer = can.CanutilsLogWriter(self._tmp, channel=channel_name.replace(" ", "_"))
+        self.frames = 0
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="ballbot-canlog", daemon=True)
+        self._thread.start()
+
+    @property
+    def native_id(self) -> int | None:
+        return self._thread.native_id
+
+    def _run(self) -> None:
+        # Batches: wake every BATCH_S and write everything queued since. Waking per frame
+        # (≈ 3500 frames/s at 500 Hz) would take the GIL from the loop thread each time.
+        recv = self._bus.recv
+        write = self._writer.on_message_received
+        try:
+            while not self._stop.wait(self.BATCH_S):
+                while (msg := recv(0.0)) is not None:
+                    write(msg)
+                    self.frames += 1
+        except BaseException as exc:  # reported by stop(); the loop never depends on it
+            self._error = exc
+
+    def stop(self) -> None:
+        """Stop the thread, write what is still queued, close and move the log into place."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        if self._error is not None:
+            raise self._error
+        while (msg := self._bus.recv(0.0)) is not None:
+            self._writer.on_message_received(msg)
+            self.frames += 1
+        self._writer.stop()
+        with open(self._tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self._tmp, self.path)
+
+
+# --- summary statistics ------------------------------------------------------------------
+
+
+def percentiles_us(values_ns: np.ndarray) -> dict[str, float | None]:
+    if values_ns.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    v = values_ns.astype(np.float64) / 1e3
+    return {
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+    }
+
+
+def state_durations(state: np.ndarray, period_s: float) -> dict[str, float]:
+    return {s.name: float(np.count_nonzero(state == s.value) * period_s) for s in State}

@@ -1,0 +1,585 @@
+"""Plant physics of the simulator: both planes of the model, drives and sensors.
+
+Per plane (DESIGN.md §1; the paper assumes the x–z and y–z planes decoupled and
+identical) the state is q = [θ, φ], q̇ and the drive current. Equation of motion (Eq. 1):
+
+    M(φ) q̈ + C(φ, φ̇) + G(φ) + D(θ̇) = [τ, τ_ext]ᵀ
+
+τ = k_t · i is the ball–body torque of the drive (k_t = ``limits.torque_per_amp_nm``,
+gearing included), i the drive current; τ_ext an external torque on the body (a push —
+the body's absolute angle is φ, so a body torque is the generalised force on φ).
+
+Integrator: classic fixed-step RK4 at ``h = period / cfg.sim.substeps`` (0.5 ms at
+500 Hz × 4). The drive current's first-order lag is solved exactly over each sub-step
+(i(t) = i* + (i₀ − i*) e^{−t/T}) and sampled at the RK4 stage times, so a lag shorter
+than the sub-step cannot make the integration stiff. ``tests/sim/test_plant.py`` shows
+the result matches scipy ``solve_ivp`` (rtol 1e-10) over 10 s.
+
+Coulomb friction is a stick–slip (Karnopp-style) model, not a smoothed ``sgn``: a
+``D_c sgn(θ̇)`` at a fixed step chatters (the sign flips every step at rest) and a
+``tanh(θ̇/ε)`` with a small ε is too stiff for the step (D_c/ε ≈ 4400 N·m·s/rad at
+ε = 1e-3 rad/s against a joint inertia < 1 kg·m²). Instead, per sub-step:
+
+* **stick** (θ̇ = 0): the friction torque is whatever keeps θ̈ = 0, as long as that is
+  within ±D_c; the robot then moves as one rigid body (only φ integrates);
+* **slip**: the friction is ``D_c σ + D_v θ̇`` with σ fixed over the sub-step (the sign of
+  θ̇, or of the impending motion when breaking away from stick);
+* a sign change of θ̇ inside a sub-step is located (secant on θ̇), the sub-step is redone up
+  to the crossing, θ̇ is set to exactly 0 and the rest of the sub-step continues in
+  whichever mode the new state calls for;
+* ``cfg.sim.coulomb_smoothing_radps`` is the Karnopp stick band: a θ̇ smaller than it at
+  the start of a sub-step snaps to stick if the holding torque is within ±D_c (catches
+  asymptotic approaches to rest that never cross zero). Snapping is an internal impulse
+  on the joint that keeps the body's generalised momentum, so it dissipates energy.
+
+* break-away from stick inside a sub-step is located the same way (where the holding
+  torque, linear in t, crosses ±D_c): stick up to there, slip for the rest.
+
+At rest with |τ| < D_c nothing moves and the friction torque exactly balances τ — no
+high-frequency sign flipping.
+
+Falling: once |φ| of either plane reaches ``cfg.sim.fall_tilt_deg`` the robot has fallen:
+``Plant.fallen`` is set, the velocities are zeroed and the state no longer integrates
+(the robot lies where it fell); time keeps running.
+
+The hot path (``step``) uses plain floats and no allocation; the model constants are
+precomputed from :class:`~ballbot_rt.model.ModelParams` and the fast 2×2 solve is tested
+against :func:`ballbot_rt.model.accelerations`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import HwConfig
+from ..model import ModelParams
+from ..model import energy as model_energy
+
+_CROSSING_ITERATIONS = 4  # regula-falsi steps locating a zero of θ̇ inside a sub-step
+_CROSSING_TOL_RADPS = 1e-9  # |θ̇| below this counts as the crossing (then set to 0)
+
+__all__ = ["ImuModel", "ImuSample", "Plane", "Plant", "PlantSpec", "encoder_counts"]
+
+
+@dataclass(frozen=True, slots=True)
+class PlantSpec:
+    """Everything the physics needs, resolved from the config (mismatch applied)."""
+
+    model: ModelParams  # the *plant's* parameters (possibly scaled, friction off)
+    substep_s: float
+    torque_per_amp_nm: float
+    max_current_a: float
+    current_lag_s: float = 0.0
+    stick_band_radps: float = 1e-3
+    fall_tilt_rad: float = math.radians(30.0)
+
+    @classmethod
+    def from_config(cls, cfg: HwConfig) -> PlantSpec:
+        sim = cfg.sim
+        model = cfg.model.scaled(
+            mass=sim.mass_scale, inertia=sim.inertia_scale, friction=sim.friction_scale
+        )
+        if not sim.friction:
+            model = model.frictionless()
+        return cls(
+            model=model,
+            substep_s=cfg.control.period_s / sim.substeps,
+            torque_per_amp_nm=cfg.limits.torque_per_amp_nm,
+            max_current_a=cfg.limits.max_current_a,
+            current_lag_s=cfg.drive.current_lag_s,
+            stick_band_radps=sim.coulomb_smoothing_radps,
+            fall_tilt_rad=math.radians(sim.fall_tilt_deg),
+        )
+
+
+class Plane:
+    """Truth state of one plane (tests read it; only :class:`Plant` writes it)."""
+
+    __slots__ = (
+        "current_a",
+        "current_target_a",
+        "dphi",
+        "dtheta",
+        "friction_nm",
+        "phi",
+        "stuck",
+        "tau_body_nm",
+        "theta",
+    )
+
+    def __init__(self, phi: float = 0.0) -> None:
+        self.theta = 0.0  # ball angle relative to the body [rad] (what the encoder measures)
+        self.phi = phi  # body angle from vertical [rad]
+        self.dtheta = 0.0
+        self.dphi = 0.0
+        self.current_a = 0.0  # actual drive current (after the lag)
+        self.current_target_a = 0.0  # drive current setpoint, clamped at the drive limit
+        self.tau_body_nm = 0.0  # external torque on the body (push)
+        self.friction_nm = 0.0  # first row of D applied in the last sub-step (for tests)
+        self.stuck = False  # Coulomb stick in the last sub-step
+
+    def position_m(self, r_ball_m: float) -> float:
+        """Floor position of the ball, x = r (θ + φ)."""
+        return r_ball_m * (self.theta + self.phi)
+
+
+class Plant:
+    """Both planes, integrated in fixed sub-steps. Index 0 = x (pitch), 1 = y (roll)."""
+
+    def __init__(self, spec: PlantSpec, initial_tilt_rad: Sequence[float] = (0.0, 0.0)) -> None:
+        if len(initial_tilt_rad) != 2:
+            raise ValueError("initial_tilt_rad needs (x, y)")
+        self.spec = spec
+        p = spec.model
+        self.planes = (Plane(float(initial_tilt_rad[0])), Plane(float(initial_tilt_rad[1])))
+        self.steps = 0  # sub-steps integrated (t = steps · h, no float drift)
+        self.fallen = False
+        self.fall_time_s: float | None = None
+        # Constants of Eq. 1 (α, β, γ, β g / r), friction, drive, step.
+        self._a = p.alpha
+        self._b = p.beta
+        self._ag = p.alpha + p.gamma
+        self._k = p.beta * p.g_mps2 / p.r_ball_m
+        self._dc = p.d_coulomb_nm
+        self._dv = p.d_viscous_nms
+        self._h = spec.substep_s
+        self._kt = spec.torque_per_amp_nm
+        self._imax = spec.max_current_a
+        self._lag = spec.current_lag_s
+        self._e_half = math.exp(-0.5 * self._h / self._lag) if self._lag > 0.0 else 0.0
+        self._e_full = math.exp(-self._h / self._lag) if self._lag > 0.0 else 0.0
+        self._band = spec.stick_band_radps
+        self._fall = spec.fall_tilt_rad
+
+    @classmethod
+    def from_config(cls, cfg: HwConfig) -> Plant:
+        tilt = [math.radians(v) for v in cfg.sim.initial_tilt_deg]
+        return cls(PlantSpec.from_config(cfg), tilt)
+
+    # --- inputs ---------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        return self.steps * self._h
+
+    @property
+    def substep_s(self) -> float:
+        return self._h
+
+    def set_current(self, axis: int, current_a: float) -> None:
+        """Drive current setpoint [A]; the drive clamps it at ±limits.max_current_a."""
+        imax = self._imax
+        if current_a != current_a:  # NaN: a drive never applies it
+            current_a = 0.0
+        self.planes[axis].current_target_a = (
+            imax if current_a > imax else (-imax if current_a < -imax else current_a)
+        )
+
+    def set_body_torque(self, axis: int, tau_nm: float) -> None:
+        """External torque on the body [N·m] (a push), held until changed."""
+        self.planes[axis].tau_body_nm = tau_nm
+
+    # --- integration ----------------------------------------------------------------
+
+    def advance(self, n_substeps: int) -> None:
+        step = self.step
+        for _ in range(n_substeps):
+            step()
+
+    def step(self) -> None:
+        """Integrate both planes by one sub-step h (a fallen robot lies still; time runs)."""
+        if self.fallen:
+            self.steps += 1
+            return
+        h = self._h
+        px, py = self.planes
+        self._step_plane(px, h, self._e_half, self._e_full)
+        self._step_plane(py, h, self._e_half, self._e_full)
+        self.steps += 1
+        fall = self._fall
+        if px.phi >= fall or px.phi <= -fall or py.phi >= fall or py.phi <= -fall:
+            self._fall_over()
+
+    def _fall_over(self) -> None:
+        self.fallen = True
+        self.fall_time_s = self.t_s
+        for pl in self.planes:
+            pl.dtheta = pl.dphi = 0.0
+            pl.current_a = 0.0
+
+    def _hold_torque(self, pl: Plane, tau: float) -> float:
+        """Friction torque that keeps θ̈ = 0 (first row of Eq. 1 with θ̈ = 0)."""
+        s = math.sin(pl.phi)
+        c = math.cos(pl.phi)
+        b = self._b
+        bs2 = b * s * pl.dphi * pl.dphi
+        ddphi = (bs2 + self._k * s + pl.tau_body_nm) / (self._ag + 2.0 * b * c)
+        return tau + bs2 - (self._a + b * c) * ddphi
+
+    def _step_plane(self, pl: Plane, h: float, e_half: float, e_full: float) -> None:
+        i0 = pl.current_a
+        it = pl.current_target_a
+        if self._lag > 0.0:
+            di = i0 - it
+            i_half = it + di * e_half
+            i_full = it + di * e_full
+        else:
+            i0 = i_half = i_full = it
+        kt = self._kt
+        dc = self._dc
+        if dc > 0.0:
+            dth = pl.dtheta
+            if dth == 0.0 or (-self._band < dth < self._band):
+                f_hold = self._hold_torque(pl, kt * i0)
+                if -dc <= f_hold <= dc:
+                    self._lock(pl)
+                    ph0, dph0 = pl.phi, pl.dphi
+                    self._stick(pl, h)
+                    pl.current_a = i_full
+                    f_end = self._hold_torque(pl, kt * i_full)
+                    if -dc <= f_end <= dc:
+                        pl.friction_nm = f_hold
+                        pl.stuck = True
+                        return
+                    # Breaks away inside the sub-step: where the holding torque crosses
+                    # ±D_c (linear in t), then slip for the rest of the sub-step.
+                    sigma = 1.0 if f_end > 0.0 else -1.0
+                    frac = (sigma * dc - f_hold) / (f_end - f_hold)
+                    h1 = frac * h
+                    pl.phi, pl.dphi = ph0, dph0
+                    self._stick(pl, h1)
+                    h2 = h - h1
+                    self._slip(
+                        pl,
+                        h2,
+                        kt * self._current_at(i0, it, h1),
+                        kt * self._current_at(i0, it, h1 + 0.5 * h2),
+                        kt * i_full,
+                        dc * sigma,
+                    )
+                    if pl.dtheta * sigma < 0.0:  # (not seen in practice) straight back
+                        self._lock(pl)
+                    pl.friction_nm = dc * sigma
+                    pl.stuck = False
+                    return
+                sigma = 1.0 if f_hold > 0.0 else -1.0  # breaks away in this direction
+            else:
+                sigma = 1.0 if dth > 0.0 else -1.0
+            th0, ph0, dth0, dph0 = pl.theta, pl.phi, pl.dtheta, pl.dphi
+            self._slip(pl, h, kt * i0, kt * i_half, kt * i_full, dc * sigma)
+            pl.stuck = False
+            pl.friction_nm = dc * sigma + self._dv * dth0
+            dth1 = pl.dtheta
+            if dth1 * sigma <= 0.0:  # θ̇ reached zero inside the sub-step
+                self._slip_to_zero(pl, h, th0, ph0, dth0, dph0, i0, it, sigma)
+        else:
+            self._slip(pl, h, kt * i0, kt * i_half, kt * i_full, 0.0)
+            pl.friction_nm = self._dv * pl.dtheta
+        pl.current_a = i_full
+
+    def _current_at(self, i0: float, it: float, t: float) -> float:
+        return it + (i0 - it) * math.exp(-t / self._lag) if self._lag > 0.0 else it
+
+    def _slip_to_zero(
+        self,
+        pl: Plane,
+        h: float,
+        th0: float,
+        ph0: float,
+        dth0: float,
+        dph0: float,
+        i0: float,
+        it: float,
+        sigma: float,
+    ) -> None:
+        """Redo the sub-step up to the zero crossing of θ̇, then continue from θ̇ = 0."""
+        dth1 = pl.dtheta
+        if dth0 * sigma <= 0.0:
+            # Broke away from (near) rest and θ̇ came back against σ within one sub-step:
+            # the joint is effectively stuck; keep the integrated pose, stop the joint.
+            self._lock(pl)
+            return
+        # Regula falsi on the bracket [0, h] of θ̇(t) (σ θ̇(0) > 0 ≥ σ θ̇(h)); every
+        # evaluation redoes the RK4 step from the start of the sub-step. θ̇ need not be
+        # monotonic inside the bracket (the torque may still exceed D_c at first).
+        kt = self._kt
+        lo, f_lo, hi, f_hi = 0.0, dth0, 1.0, dth1
+        frac = 1.0
+        for _ in range(_CROSSING_ITERATIONS):
+            frac = lo + (hi - lo) * f_lo / (f_lo - f_hi)
+            h1 = frac * h
+            pl.theta, pl.phi, pl.dtheta, pl.dphi = th0, ph0, dth0, dph0
+            self._slip(
+                pl,
+                h1,
+                kt * i0,
+                kt * self._current_at(i0, it, 0.5 * h1),
+                kt * self._current_at(i0, it, h1),
+                self._dc * sigma,
+            )
+            d = pl.dtheta
+            if -_CROSSING_TOL_RADPS < d < _CROSSING_TOL_RADPS:
+                break
+            if d * sigma > 0.0:
+                lo, f_lo = frac, d
+            else:
+                hi, f_hi = frac, d
+        self._lock(pl)  # removes the tiny residual θ̇ of the root finding
+        h1 = frac * h
+        h2 = h - h1
+        if h2 <= 0.0:
+            return
+        i1 = self._current_at(i0, it, h1)
+        f_hold = self._hold_torque(pl, kt * i1)
+        if -self._dc <= f_hold <= self._dc:
+            self._stick(pl, h2)
+            pl.stuck = True
+            pl.friction_nm = f_hold
+            return
+        sigma2 = 1.0 if f_hold > 0.0 else -1.0
+        self._slip(
+            pl,
+            h2,
+            kt * i1,
+            kt * self._current_at(i0, it, h1 + 0.5 * h2),
+            kt * self._current_at(i0, it, h),
+            self._dc * sigma2,
+        )
+        if pl.dtheta * sigma2 < 0.0:  # reversed again within the same sub-step: stop
+            self._lock(pl)
+
+    def _lock(self, pl: Plane) -> None:
+        """Stick the joint now: θ̇ → 0 by an internal impulse (Coulomb lock-up).
+
+        The impulse acts on θ only (M Δq̇ = [J, 0]ᵀ), so the second row keeps the body's
+        generalised momentum: Δφ̇ = −(m12/m22) Δθ̇. That makes the lock-up dissipative
+        (ΔE = −½ θ̇² det M / m22) instead of creating energy from the cross term.
+        """
+        w = pl.dtheta
+        if w != 0.0:
+            c = math.cos(pl.phi)
+            pl.dphi += (self._a + self._b * c) / (self._ag + 2.0 * self._b * c) * w
+            pl.dtheta = 0.0
+
+    def _slip(
+        self, pl: Plane, h: float, tau0: float, tau_half: float, tau_full: float, f_c: float
+    ) -> None:
+        """One RK4 step of the full plane (Eq. 1) with Coulomb part ``f_c`` held fixed."""
+        a = self._a
+        b = self._b
+        ag = self._ag
+        k = self._k
+        dv = self._dv
+        tb = pl.tau_body_nm
+        sin = math.sin
+        cos = math.cos
+        th, ph, w, v = pl.theta, pl.phi, pl.dtheta, pl.dphi
+
+        # Stage 1 at (th, ph, w, v), t
+        s = sin(ph)
+        c = cos(ph)
+        m12 = a + b * c
+        m22 = ag + 2.0 * b * c
+        cor = b * s * v * v
+        r1 = tau0 + cor - f_c - dv * w
+        r2 = cor + k * s + tb
+        inv = 1.0 / (a * m22 - m12 * m12)
+        k1w = (m22 * r1 - m12 * r2) * inv
+        k1v = (a * r2 - m12 * r1) * inv
+        k1t, k1p = w, v
+        # Stage 2 at t + h/2
+        hh = 0.5 * h
+        w2 = w + hh * k1w
+        v2 = v + hh * k1v
+        ph2 = ph + hh * k1p
+        s = sin(ph2)
+        c = cos(ph2)
+        m12 = a + b * c
+        m22 = ag + 2.0 * b * c
+        cor = b * s * v2 * v2
+        r1 = tau_half + cor - f_c - dv * w2
+        r2 = cor + k * s + tb
+        inv = 1.0 / (a * m22 - m12 * m12)
+        k2w = (m22 * r1 - m12 * r2) * inv
+        k2v = (a * r2 - m12 * r1) * inv
+        k2t, k2p = w2, v2
+        # Stage 3 at t + h/2
+        w3 = w + hh * k2w
+        v3 = v + hh * k2v
+        ph3 = ph + hh * k2p
+        s = sin(ph3)
+        c = cos(ph3)
+        m12 = a + b * c
+        m22 = ag + 2.0 * b * c
+        cor = b * s * v3 * v3
+        r1 = tau_half + cor - f_c - dv * w3
+        r2 = cor + k * s + tb
+        inv = 1.0 / (a * m22 - m12 * m12)
+        k3w = (m22 * r1 - m12 * r2) * inv
+        k3v = (a * r2 - m12 * r1) * inv
+        k3t, k3p = w3, v3
+        # Stage 4 at t + h
+        w4 = w + h * k3w
+        v4 = v + h * k3v
+        ph4 = ph + h * k3p
+        s = sin(ph4)
+        c = cos(ph4)
+        m12 = a + b * c
+        m22 = ag + 2.0 * b * c
+        cor = b * s * v4 * v4
+        r1 = tau_full + cor - f_c - dv * w4
+        r2 = cor + k * s + tb
+        inv = 1.0 / (a * m22 - m12 * m12)
+        k4w = (m22 * r1 - m12 * r2) * inv
+        k4v = (a * r2 - m12 * r1) * inv
+
+        h6 = h / 6.0
+        pl.theta = th + h6 * (k1t + 2.0 * k2t + 2.0 * k3t + w4)
+        pl.phi = ph + h6 * (k1p + 2.0 * k2p + 2.0 * k3p + v4)
+        pl.dtheta = w + h6 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
+        pl.dphi = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+
+    def _stick(self, pl: Plane, h: float) -> None:
+        """One RK4 step with the joint stuck (θ̇ = θ̈ = 0): the robot pivots as one body.
+
+        Second row of Eq. 1 with θ̈ = 0: m22(φ) φ̈ = β sin φ φ̇² + (β g / r) sin φ + τ_ext.
+        """
+        b = self._b
+        ag = self._ag
+        k = self._k
+        tb = pl.tau_body_nm
+        sin = math.sin
+        cos = math.cos
+        ph, v = pl.phi, pl.dphi
+        hh = 0.5 * h
+
+        s = sin(ph)
+        k1v = (b * s * v * v + k * s + tb) / (ag + 2.0 * b * cos(ph))
+        v2 = v + hh * k1v
+        ph2 = ph + hh * v
+        s = sin(ph2)
+        k2v = (b * s * v2 * v2 + k * s + tb) / (ag + 2.0 * b * cos(ph2))
+        v3 = v + hh * k2v
+        ph3 = ph + hh * v2
+        s = sin(ph3)
+        k3v = (b * s * v3 * v3 + k * s + tb) / (ag + 2.0 * b * cos(ph3))
+        v4 = v + h * k3v
+        ph4 = ph + h * v3
+        s = sin(ph4)
+        k4v = (b * s * v4 * v4 + k * s + tb) / (ag + 2.0 * b * cos(ph4))
+        h6 = h / 6.0
+        pl.phi = ph + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        pl.dphi = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+
+    # --- observation (tests, sensors) ---------------------------------------------------
+
+    def accelerations(self, axis: int) -> tuple[float, float]:
+        """(θ̈, φ̈) of a plane now, with the friction of the last sub-step (for tests)."""
+        pl = self.planes[axis]
+        a, b, ag, k = self._a, self._b, self._ag, self._k
+        s, c = math.sin(pl.phi), math.cos(pl.phi)
+        m12 = a + b * c
+        m22 = ag + 2.0 * b * c
+        cor = b * s * pl.dphi * pl.dphi
+        r1 = self._kt * pl.current_a + cor - pl.friction_nm
+        r2 = cor + k * s + pl.tau_body_nm
+        det = a * m22 - m12 * m12
+        return (m22 * r1 - m12 * r2) / det, (a * r2 - m12 * r1) / det
+
+    def energy_j(self, axis: int) -> float:
+        """Mechanical energy of a plane (model.energy)."""
+        pl = self.planes[axis]
+        return model_energy(self.spec.model, pl.phi, pl.dtheta, pl.dphi)
+
+    def tilt_rad(self) -> float:
+        """Largest body angle of the two planes [rad]."""
+        return max(abs(self.planes[0].phi), abs(self.planes[1].phi))
+
+
+def encoder_counts(theta_rad: float, counts_per_rev: int) -> int:
+    """Incremental-encoder reading of the ball angle: whole counts, floor (no rounding up)."""
+    return math.floor(theta_rad * counts_per_rev / (2.0 * math.pi))
+
+
+class ImuSample:
+    """One IMU measurement: pitch = φ_x, roll = φ_y and their rates [rad, rad/s]."""
+
+    __slots__ = ("pitch_rad", "pitch_rate_radps", "roll_rad", "roll_rate_radps")
+
+    def __init__(self) -> None:
+        self.pitch_rad = 0.0
+        self.roll_rad = 0.0
+        self.pitch_rate_radps = 0.0
+        self.roll_rate_radps = 0.0
+
+
+class ImuModel:
+    """Body-angle sensor: truth + constant bias + white noise, ``latency_cycles`` late.
+
+    Noise is drawn from a seeded numpy ``Generator`` in blocks (refilled every
+    ``block`` samples) so a cycle costs list indexing, not a numpy call. Latency: the
+    sample returned at cycle k is the one taken at cycle k − latency_cycles (the first
+    samples repeat the initial one).
+    """
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        *,
+        noise_rad: float = 0.0,
+        rate_noise_radps: float = 0.0,
+        bias_rad: float = 0.0,
+        latency_cycles: int = 0,
+        block: int = 1024,
+    ) -> None:
+        self._rng = rng
+        self._noise = noise_rad
+        self._rate_noise = rate_noise_radps
+        self._bias = bias_rad
+        self._block = block
+        self._z: list[float] = []
+        self._zi = 0
+        n = latency_cycles + 1
+        self._ring = [ImuSample() for _ in range(n)]
+        self._head = 0  # next slot to write
+        self._filled = 0
+
+    @classmethod
+    def from_config(cls, cfg: HwConfig, rng: np.random.Generator) -> ImuModel:
+        sim = cfg.sim
+        return cls(
+            rng,
+            noise_rad=math.radians(sim.imu_noise_deg),
+            rate_noise_radps=math.radians(sim.imu_rate_noise_dps),
+            bias_rad=math.radians(sim.imu_bias_deg),
+            latency_cycles=sim.imu_latency_cycles,
+        )
+
+    def _normal(self) -> float:
+        if self._zi >= len(self._z):
+            self._z = self._rng.standard_normal(self._block).tolist()
+            self._zi = 0
+        z = self._z[self._zi]
+        self._zi += 1
+        return z
+
+    def sample(self, plant: Plant) -> ImuSample:
+        """Measure now; returns the (possibly delayed) sample to report this cycle."""
+        px, py = plant.planes
+        slot = self._ring[self._head]
+        n, nr, bias = self._noise, self._rate_noise, self._bias
+        slot.pitch_rad = px.phi + bias + (n * self._normal() if n > 0.0 else 0.0)
+        slot.roll_rad = py.phi + bias + (n * self._normal() if n > 0.0 else 0.0)
+        slot.pitch_rate_radps = px.dphi + (nr * self._normal() if nr > 0.0 else 0.0)
+        slot.roll_rate_radps = py.dphi + (nr * self._normal() if nr > 0.0 else 0.0)
+        size = len(self._ring)
+        self._head = (self._head + 1) % size
+        if self._filled < size:
+            self._filled += 1
+        if self._filled < size:  # not enough history yet: the oldest sample there is
+            return self._ring[0]
+        return self._ring[self._head]  # the oldest = latency_cycles ago

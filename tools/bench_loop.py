@@ -1,0 +1,223 @@
+#!/usr/bin/env python3
+"""Benchmark of the on-board loop (issue 4). Not a test: prints numbers.
+
+    .venv/bin/python tools/bench_loop.py [--seconds S] [--no-rt]
+
+1. Per-cycle compute time (frames in → commands sent: safety, state machine, control,
+   encode, send) p50/p99 at 500 Hz and 1 kHz, real-time ``balance`` with the best-effort
+   RT set-up (SCHED_FIFO where permitted): (a) the simulator polled inline on the loop
+   thread — the loop's own cost; (b) the simulator on its own thread (``--sim``), which
+   shares the GIL with the loop. Target: p99 ≤ 10 % of the period at 1 kHz.
+2. Wake-up lateness p50/p99 of this loop's absolute-deadline sleep vs a naive
+   ``time.sleep(period)`` loop, same thread, same priority, same dummy work per cycle,
+   back to back in this run. For the naive loop also the drift from the ideal schedule.
+3. Lockstep real-time factor of ``run --plan plans/1m_diag.npz --sim --lockstep`` (target
+   ≥ 20×), with the share of wall time spent in python-can's virtual bus ``send`` (which
+   deep-copies every frame once per receiving handle).
+4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from ballbot_rt.config import load_config  # noqa: E402
+from ballbot_rt.planner.planfile import load_plan  # noqa: E402
+from ballbot_rt.protocol.codec import Codec  # noqa: E402
+from ballbot_rt.runtime import rtsetup  # noqa: E402
+from ballbot_rt.runtime.loop import MonotonicClock, RunSpec  # noqa: E402
+from ballbot_rt.runtime.session import SessionOptions, bus_load, run_session  # noqa: E402
+
+
+def pct(values_us: np.ndarray) -> str:
+    if values_us.size == 0:
+        return "—"
+    return (
+        f"p50 {np.percentile(values_us, 50):7.1f} µs   p99 {np.percentile(values_us, 99):7.1f} µs"
+    )
+
+
+def compute_at(
+    rate_hz: float, seconds: float, rt: rtsetup.RtOptions | None, log_dir: Path, *, inline: bool
+):
+    """``inline``: the simulator is polled on the loop thread between the loop's steps (its
+    time advances one period per SYNC) while the loop keeps real deadlines — the loop's
+    own compute time, without the GIL contention of an in-process simulator thread that
+    a robot does not have. Otherwise the simulator runs on its own thread (``--sim``)."""
+    cfg = load_config()
+    # The plan-free balance run works at any rate (a plan is made for one rate).
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=rate_hz))
+    spec = RunSpec(plan=None, balance_duration_s=seconds, lockstep=False)
+    res = run_session(
+        SessionOptions(
+            cfg=cfg,
+            spec=spec,
+            mode="balance",
+            sim=True,
+            log_dir=log_dir,
+            rt=rt,
+            install_signal_handlers=False,
+            clock=MonotonicClock() if inline else None,
+        )
+    )
+    a = res.telemetry.arrays()
+    bal = a["state"] >= 2
+    return res, a["compute_ns"][bal] / 1e3, a["lateness_ns"][bal] / 1e3, a["collect_ns"][bal] / 1e3
+
+
+def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str, np.ndarray]:
+    period_ns = round(1e9 / rate_hz)
+    n = int(seconds * rate_hz)
+    work_ns = int(work_us * 1e3)
+
+    def work() -> None:
+        end = time.monotonic_ns() + work_ns
+        while time.monotonic_ns() < end:
+            pass
+
+    # this loop: absolute deadlines, MonotonicClock.sleep_until_ns
+    late = np.zeros(n)
+    t0 = time.monotonic_ns() + period_ns
+    for k in range(n):
+        deadline = t0 + k * period_ns
+        MonotonicClock.sleep_until_ns(deadline)
+        late[k] = time.monotonic_ns() - deadline
+        work()
+    # naive: time.sleep(period) after the work; lateness against the ideal schedule
+    naive_wake = np.zeros(n)
+    naive_over = np.zeros(n)
+    t0 = time.monotonic_ns()
+    for k in range(n):
+        before = time.monotonic_ns()
+        time.sleep(period_ns * 1e-9)
+        now = time.monotonic_ns()
+        naive_over[k] = now - before - period_ns
+        naive_wake[k] = now
+        work()
+    ideal = t0 + period_ns * np.arange(1, n + 1)
+    return {
+        "abs_late_us": late / 1e3,
+        "naive_oversleep_us": naive_over / 1e3,
+        "naive_drift_ms": (naive_wake - ideal) / 1e6,
+    }
+
+
+def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
+    import can.interfaces.virtual as virtual
+
+    cfg = load_config()
+    plan = load_plan(REPO / "plans" / "1m_diag.npz", rate_hz=cfg.control.rate_hz)
+    spent = [0.0, 0]
+    orig = virtual.VirtualBus.send
+    perf = time.perf_counter
+
+    def timed_send(self, msg, timeout=None):  # type: ignore[no-untyped-def]
+        t = perf()
+        try:
+            return orig(self, msg, timeout)
+        finally:
+            spent[0] += perf() - t
+            spent[1] += 1
+
+    virtual.VirtualBus.send = timed_send  # measurement only (restored below)
+    try:
+        res = run_session(
+            SessionOptions(
+                cfg=cfg,
+                spec=RunSpec(plan=plan, lockstep=True),
+                plan_path="plans/1m_diag.npz",
+                sim=True,
+                log_dir=log_dir,
+                install_signal_handlers=False,
+            )
+        )
+    finally:
+        virtual.VirtualBus.send = orig
+    wall = res.result.wall_s
+    sim_s = res.result.cycles * cfg.control.period_s
+    return sim_s / wall, spent[0] / wall, wall / res.result.cycles * 1e6, spent[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--seconds", type=float, default=5.0, help="real-time run length per rate")
+    ap.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO")
+    args = ap.parse_args()
+    rt = None if args.no_rt else rtsetup.RtOptions(priority=50, lock_memory=False, gc_freeze=True)
+    print(f"# bench_loop  (python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
+          f"load {os.getloadavg()[0]:.2f})")  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        log_dir = Path(tmp)
+        comp500 = None
+        for inline, title in (
+            (True, "loop compute time (frames in → commands out), simulator polled inline"),
+            (False, "real-time --sim: simulator on its own thread (shares the GIL)"),
+        ):
+            print(f"\n## {title}")
+            for rate in (500.0, 1000.0):
+                res, comp, late, coll = compute_at(rate, args.seconds, rt, log_dir, inline=inline)
+                if inline and rate == 500.0:
+                    comp500 = comp
+                period_us = 1e6 / rate
+                p99 = np.percentile(comp, 99)
+                fifo = next(
+                    (s["ok"] for s in res.summary["rt_setup"] if s["name"] == "sched_fifo"), False
+                )
+                fault = res.summary["fault"]
+                print(
+                    f"{rate:6.0f} Hz  compute {pct(comp)}  (p99 = {100 * p99 / period_us:4.1f} % "
+                    f"of the period)\n"
+                    f"           wake-up lateness {pct(late)}   collect {pct(coll)}\n"
+                    f"           overruns {res.summary['overruns']}, end {res.summary['end']}"
+                    f"{' ' + fault['reason'][:60] if fault else ''}, "
+                    f"SCHED_FIFO {'on' if fifo else 'off'}"
+                )
+        comp = comp500
+        print("\n## wake-up lateness: absolute deadlines vs naive time.sleep(period), 500 Hz")
+        if rt is not None:
+            steps = rtsetup.apply(dataclasses.replace(rt, gc_freeze=False))
+            print("   (" + ", ".join(f"{s.name}: {'ok' if s.ok else 'no'}" for s in steps) + ")")
+        cmp_ = sleep_comparison(500.0, args.seconds, work_us=float(np.percentile(comp, 50)))
+        print(f"   this loop (absolute deadline)  lateness {pct(cmp_['abs_late_us'])}")
+        print(f"   naive sleep(period)            oversleep {pct(cmp_['naive_oversleep_us'])}")
+        d = cmp_["naive_drift_ms"]
+        print(f"   naive drift from the schedule after {args.seconds:g} s: {d[-1]:.1f} ms "
+              f"(p99 of per-cycle lateness vs schedule {np.percentile(d, 99):.1f} ms)")  # fmt: skip
+        if rt is not None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        print("\n## lockstep 1m_diag (controller + simulator + CAN logger, one process)")
+        rtf, bus_share, us_per_cycle, sends = lockstep_rtf(log_dir)
+        print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; target ≥ 20×)")
+        print(f"   python-can VirtualBus.send: {100 * bus_share:4.1f} % of the wall time "
+              f"({sends} sends; each deep-copies the frame per receiving handle)")  # fmt: skip
+    cfg = load_config()
+    bl = bus_load(Codec.from_config(cfg), cfg)
+    print("\n## bus load per cycle (classic CAN, 11-bit ids)")
+    for f in bl["frames"]:
+        print(f"   {f['name']:<15} DLC {f['dlc']}  {f['bits']:3d} bits ({f['bits_worst']} stuffed)")
+    print(
+        f"   per cycle: {bl['bits_per_cycle']} bits nominal / {bl['bits_per_cycle_worst']} worst "
+        f"= {bl['cycle_time_us']:.0f}/{bl['cycle_time_us_worst']:.0f} µs at "
+        f"{bl['bitrate'] / 1e6:g} Mbit/s; + {bl['heartbeats_per_s']:.0f} heartbeats/s\n"
+        f"   load at {bl['rate_hz']:g} Hz: {bl['load_percent']:.1f} % nominal, "
+        f"{bl['load_percent_worst']:.1f} % worst case (1 kHz: "
+        f"{2 * bl['load_percent']:.1f} % / {2 * bl['load_percent_worst']:.1f} %)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -106,6 +106,11 @@ def open_bus(
     saved_disabled = sc_log.disabled
     sc_log.disabled = True
     try:
+        if iface == "virtual":
+            # python-can's virtual bus with a cheaper per-receiver copy (inproc.py).
+            from .inproc import InProcessBus
+
+            return InProcessBus(channel=chan, **resolved)
         return can.Bus(interface=iface, channel=chan, ignore_config=True, **resolved)
     except OSError as exc:
         raise BusError(_socketcan_problem(chan, exc)) from None

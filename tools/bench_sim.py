@@ -47,8 +47,18 @@ def _repeat(args: argparse.Namespace) -> int:
     return max(5, min(30, args.repeat // 10))
 
 
-def _bus(channel: str) -> can.BusABC:
-    return can.Bus(interface="virtual", channel=channel, ignore_config=True)
+def _bus(channel: str, backend: str = "open_bus") -> can.BusABC:
+    """A ``virtual`` bus handle: the project's factory (open_bus → protocol.inproc) or
+    python-can's own VirtualBus, to compare."""
+    if backend == "python-can":
+        return can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    from ballbot_rt.protocol.bus import open_bus
+
+    return open_bus(_CFG[0].can, interface="virtual", channel=channel)
+
+
+_CFG: list[HwConfig] = []
+BACKENDS = ("python-can", "open_bus")
 
 
 # --- physics -------------------------------------------------------------------------------
@@ -143,39 +153,44 @@ def bench_sim(args: argparse.Namespace) -> None:
 
 
 def bench_bus(args: argparse.Namespace) -> None:
+    _CFG[:] = [args.cfg]
     print("\n## python-can virtual bus: µs per frame (send + the receiver's recv)\n")
     rows = []
-    for n_rx in (1, 2):
-        for kind in ("bytes", "bytearray"):
-            ch = f"bench-bus-{next(_channels)}"
-            tx = _bus(ch)
-            rxs = [_bus(ch) for _ in range(n_rx)]
-            msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
-            if kind == "bytes":
-                msg.data = bytes(8)  # python-can's deepcopy of bytes is free, of bytearray not
+    for backend in BACKENDS:
+        for n_rx in (1, 2):
+            for kind in ("bytes", "bytearray"):
+                ch = f"bench-bus-{next(_channels)}"
+                tx = _bus(ch, backend)
+                rxs = [_bus(ch, backend) for _ in range(n_rx)]
+                msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(8))
+                if kind == "bytes":
+                    msg.data = bytes(
+                        8
+                    )  # python-can's deepcopy of bytes is free, of a bytearray not
 
-            def run(n: int, tx=tx, rxs=rxs, msg=msg) -> None:
-                for _ in range(n):
-                    tx.send(msg)
-                    for r in rxs:
-                        r.recv(0.0)
+                def run(n: int, tx=tx, rxs=rxs, msg=msg) -> None:
+                    for _ in range(n):
+                        tx.send(msg)
+                        for r in rxs:
+                            r.recv(0.0)
 
-            us = _best_us_per(run, 2000, _repeat(args))
-            rows.append((f"{n_rx} receiver(s), data as {kind}", us))
-            for b in (tx, *rxs):
-                b.shutdown()
+                us = _best_us_per(run, 2000, _repeat(args))
+                rows.append((f"{backend:10s} {n_rx} receiver(s), data as {kind}", us))
+                for b in (tx, *rxs):
+                    b.shutdown()
     ch = f"bench-bus-{next(_channels)}"
     a, b = _bus(ch), _bus(ch)
     us_empty = _best_us_per(lambda n: [b.recv(0.0) for _ in range(n)], 2000, _repeat(args))
-    rows.append(("recv(0) on an empty queue", us_empty))
+    rows.append(("open_bus   recv(0) on an empty queue", us_empty))
     a.shutdown()
     b.shutdown()
     width = max(len(r[0]) for r in rows)
     for label, us in rows:
         print(f"{label:{width}s} {us:8.2f} µs")
     print(
-        "\nVirtualBus.send deep-copies the Message for every other bus instance on the channel"
-        "\n(a third instance, e.g. a can.log writer, doubles it); recv is a queue.get."
+        "\npython-can's VirtualBus.send deep-copies the Message for every other handle on the"
+        "\nchannel (a third handle, e.g. a can.log writer, doubles it); open_bus returns"
+        "\nprotocol.inproc.InProcessBus (constructor copy, SimpleQueue)."
     )
 
 
@@ -184,6 +199,7 @@ def bench_bus(args: argparse.Namespace) -> None:
 
 def bench_lockstep(args: argparse.Namespace) -> None:
     cfg: HwConfig = args.cfg
+    _CFG[:] = [cfg]
     codec = Codec.from_config(cfg)
     nodes = cfg.can.nodes
     kt = cfg.limits.torque_per_amp_nm
@@ -201,10 +217,15 @@ def bench_lockstep(args: argparse.Namespace) -> None:
         "\n   frames → state feedback → 2 commands → robot.poll), cycles per second\n"
     )
     rows = []
-    for label, extra_listener in (("controller + robot", False), ("+ a listener bus", True)):
+    cases = [
+        (f"{backend}: controller + robot" + (" + listener" if extra else ""), backend, extra)
+        for backend in BACKENDS
+        for extra in (False, True)
+    ]
+    for label, backend, extra_listener in cases:
         ch = f"bench-lockstep-{next(_channels)}"
-        cbus, rbus = _bus(ch), _bus(ch)
-        listener = _bus(ch) if extra_listener else None
+        cbus, rbus = _bus(ch, backend), _bus(ch, backend)
+        listener = _bus(ch, backend) if extra_listener else None
         robot = SimulatedRobot(rbus, cfg, lockstep=True, codec=codec)
         msgs = {
             "sync": can.Message(arbitration_id=sync.frame_id, is_extended_id=False, data=bytes(2)),
@@ -258,10 +279,14 @@ def bench_lockstep(args: argparse.Namespace) -> None:
     period_us = 1e6 / cfg.control.rate_hz
     for label, us in rows:
         print(
-            f"{label:22s} {us:7.1f} µs/cycle  {1e6 / us:8.0f} cycles/s"
+            f"{label:42s} {us:7.1f} µs/cycle  {1e6 / us:8.0f} cycles/s"
             f"  {period_us / us:5.1f}× real time at {cfg.control.rate_hz:g} Hz"
         )
-    print("\n(7 frames per cycle plus a heartbeat every 50 cycles; target ≥ 20× = ≤ 100 µs)")
+    print(
+        "\n(7 frames per cycle plus 3 heartbeats every 50 cycles; the listener is a third"
+        "\nhandle that drains the channel like the runtime's can.log writer;"
+        "\ntarget ≥ 20× real time = ≤ 100 µs per cycle)"
+    )
 
 
 SIM_SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {
@@ -283,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown section {unknown[0]!r} (choose from {', '.join(SIM_SECTIONS)})")
     args.cfg = load_config(args.config)
+    _CFG[:] = [args.cfg]
     print(f"python {platform.python_version()} on {platform.machine()}, {platform.platform()}")
     for name in args.sections or list(SIM_SECTIONS):
         SIM_SECTIONS[name](args)

@@ -220,6 +220,7 @@ class SimulatedRobot:
         self._bus_faults: list[Fault] = []  # spoof, flood (not tied to a node)
         self._fault_state: dict[Any, Any] = {}  # per-fault memory (latched, captured frames)
         self._last_frame: dict[str, bytes] = {}
+        self._keep_last = any(f.kind == "stale" for f in self.faults)
         self._delayed: list[tuple[float, can.Message]] = []  # (due, frame): latency fault
         self._frozen: dict[str, tuple[float, ...]] = {}
 
@@ -456,7 +457,8 @@ class SimulatedRobot:
     def _send(self, mc: MessageCodec, data: bytes) -> None:
         msg = self._tx[mc.name]
         msg.data = data
-        self._last_frame[mc.name] = data
+        if self._keep_last:  # a stale fault will repeat the last frame before its T
+            self._last_frame[mc.name] = data
         try:
             self.bus.send(msg)
             self.stats["sent"] += 1

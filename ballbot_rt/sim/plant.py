@@ -24,16 +24,18 @@ Coulomb friction is a stick–slip (Karnopp-style) model, not a smoothed ``sgn``
   within ±D_c; the robot then moves as one rigid body (only φ integrates);
 * **slip**: the friction is ``D_c σ + D_v θ̇`` with σ fixed over the sub-step (the sign of
   θ̇, or of the impending motion when breaking away from stick);
-* a sign change of θ̇ inside a sub-step is located (secant on θ̇), the sub-step is redone up
-  to the crossing, θ̇ is set to exactly 0 and the rest of the sub-step continues in
-  whichever mode the new state calls for;
+* a sign change of θ̇ inside a sub-step is located (regula falsi on θ̇, each trial a fresh
+  RK4 step from the sub-step's start), θ̇ is set to exactly 0 there and the rest of the
+  sub-step continues in whichever mode the new state calls for;
+* break-away from stick inside a sub-step is located likewise (where the holding torque,
+  linear in t, crosses ±D_c): stick up to there, slip for the rest;
 * ``cfg.sim.coulomb_smoothing_radps`` is the Karnopp stick band: a θ̇ smaller than it at
   the start of a sub-step snaps to stick if the holding torque is within ±D_c (catches
   asymptotic approaches to rest that never cross zero). Snapping is an internal impulse
   on the joint that keeps the body's generalised momentum, so it dissipates energy.
 
-* break-away from stick inside a sub-step is located the same way (where the holding
-  torque, linear in t, crosses ±D_c): stick up to there, slip for the rest.
+``tests/sim/test_plant.py`` shows that scipy solutions with a smooth ``D_c tanh(θ̇/ε)``
+converge to this model as ε → 0 (the Filippov limit of the discontinuous friction).
 
 At rest with |τ| < D_c nothing moves and the friction torque exactly balances τ — no
 high-frequency sign flipping.

@@ -22,8 +22,11 @@ re-synchronised on that frame instead of being rejected forever.
 
 Any frame on an id only this controller sends (SYNC, DRIVE_*_CMD, our heartbeat), or any
 frame carrying our sender id, means another node is acting as the controller
-(``foreign``). With ``receive_own_messages`` on, our own frames (``is_rx`` False) are
-skipped.
+(``foreign``). Only when the bus hands back our own frames (``receive_own_messages``
+on) are frames with ``is_rx`` False skipped as ours: python-can's socketcan backend sets
+``is_rx`` False for every frame *created on this host* (the kernel's MSG_DONTROUTE) — on
+vcan that is every frame, e.g. all of a simulator process's answers — so without own
+messages ``is_rx`` says nothing about who sent a frame.
 
 Hot path: preallocated :class:`can.Message` objects whose ``data`` is overwritten in place,
 the codec's precompiled struct-free encoders, a dict dispatch on the CAN id; the only
@@ -135,9 +138,14 @@ class CycleFrames:
 class ControllerLink:
     """The controller node on one python-can bus handle."""
 
-    def __init__(self, bus: can.BusABC, codec: Codec, cfg: HwConfig) -> None:
+    def __init__(
+        self, bus: can.BusABC, codec: Codec, cfg: HwConfig, *, own_messages: bool | None = None
+    ) -> None:
         self.bus = bus
         self.codec = codec
+        # Does ``bus`` deliver our own frames back (default: as configured)? Only then is
+        # is_rx False "ours" (see the module docstring).
+        self._skip_own = cfg.can.receive_own_messages if own_messages is None else own_messages
         nodes = cfg.can.nodes
         self.node_id = nodes["controller"]
         self.node_names = tuple(n for n in nodes if n != "controller")
@@ -266,7 +274,7 @@ class ControllerLink:
     def handle(self, msg: can.Message) -> None:
         """Classify one received frame into ``self.frames``."""
         f = self.frames
-        if not msg.is_rx:  # our own frame reflected (receive_own_messages on)
+        if self._skip_own and not msg.is_rx:  # our own frame reflected
             return
         self.rx_total += 1
         entry = self._dispatch.get(msg.arbitration_id)

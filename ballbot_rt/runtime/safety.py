@@ -122,6 +122,7 @@ class SafetyMonitor:
         "_tilt_limit_rad",
         "_tilt_rate_limit_radps",
         "_timeout_cycles",
+        "_was_armed",
         "crc_budget",
         "crc_errors_total",
         "overruns_total",
@@ -150,6 +151,7 @@ class SafetyMonitor:
         self._invalid_run = [0] * len(message_names)
         self._stale_run = [0] * len(message_names)
         self._overrun_run = 0
+        self._was_armed = False
         self.crc_errors_total = 0
         self.overruns_total = 0
 
@@ -181,7 +183,12 @@ class SafetyMonitor:
         for i in range(len(invalid_run)):
             invalid_run[i] = 0 if fresh[i] else invalid_run[i] + 1
             stale_run[i] = stale_run[i] + 1 if (stale[i] and not fresh[i]) else 0
-        armed = state is not State.INIT  # before arming, nodes may still be booting
+        # Before arming, nodes may still be booting: no timeouts yet. A STOP requested
+        # before the robot was ever armed (Ctrl-C while waiting for nodes) stays unarmed,
+        # so it ends as the controlled stop it is, not as a sensor timeout.
+        if state is not State.INIT and state is not State.STOP:
+            self._was_armed = True
+        armed = self._was_armed and state is not State.INIT
 
         # --- someone else on the bus ----------------------------------------------------
         if f.foreign_id >= 0:

@@ -268,7 +268,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     wanted += [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD")]
     iface_eff = interface or cfg.can.interface
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
-    bus = open_bus(cfg.can, interface=interface, channel=channel, can_filters=filters)
+    # The controller never needs its own frames back (with them, socketcan could not tell
+    # ours from another local process's: both arrive with is_rx False — see link.py).
+    bus = open_bus(
+        cfg.can,
+        interface=interface,
+        channel=channel,
+        receive_own_messages=False,
+        can_filters=filters,
+    )
     closers: list[Any] = [bus]
     robot = None
     sim_thread: threading.Thread | None = None
@@ -282,7 +290,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
     run_dir: Path | None = None
     log_error: str | None = None
     tel = Telemetry(spec.capacity(cfg))
-    link = ControllerLink(bus, codec, cfg)
+    link = ControllerLink(bus, codec, cfg, own_messages=False)
     try:
         log_bus = open_bus(cfg.can, interface=interface, channel=channel)
         closers.append(log_bus)

@@ -1,16 +1,12 @@
 """Kernel SocketCAN over a vcan interface (``pytest -m vcan``; tools/vcan-vm runs it in a VM).
 
-Needs an up vcan interface: ``$BALLBOT_VCAN`` or ``vcan0``
-(``sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 up``).
-Skipped with the reason otherwise. Each test waits at most a second, and only when failing.
+Needs an up vcan interface: ``$BALLBOT_VCAN`` or ``vcan0`` (tests/vcan_support.py);
+skipped with the reason otherwise. Each test waits at most a second, and only when failing.
 """
 
 from __future__ import annotations
 
-import os
 import random
-import socket
-from pathlib import Path
 
 import can
 import pytest
@@ -20,34 +16,12 @@ from ballbot_rt.errors import BusError
 from ballbot_rt.protocol.bus import id_filters, open_bus
 from ballbot_rt.protocol.codec import Codec
 
-VCAN = os.environ.get("BALLBOT_VCAN", "vcan0")
+from ..vcan_support import VCAN, VCAN_MARKS
+
 RECV_TIMEOUT_S = 1.0
 SILENCE_S = 0.1
 
-
-def _vcan_unavailable() -> str | None:
-    if not hasattr(socket, "AF_CAN"):
-        return "no SocketCAN on this platform"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        return f"kernel has no SocketCAN (AF_CAN: {exc.strerror})"
-    ifdir = Path("/sys/class/net") / VCAN
-    if not ifdir.exists():
-        return f"no {VCAN} interface (set $BALLBOT_VCAN or create vcan0)"
-    try:
-        if not int((ifdir / "flags").read_text(), 16) & 0x1:
-            return f"{VCAN} is down (ip link set {VCAN} up)"
-    except (OSError, ValueError):
-        pass
-    return None
-
-
-_REASON = _vcan_unavailable()
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skipif(_REASON is not None, reason=f"needs vcan: {_REASON}"),
-]
+pytestmark = VCAN_MARKS
 
 
 def drain(bus: can.BusABC) -> list[can.Message]:

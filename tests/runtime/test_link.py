@@ -185,3 +185,50 @@ def test_what_the_controller_sends_decodes_with_cantools(pair, codec, hw) -> Non
     for name in got:  # every frame carries a valid E2E CRC
         mc = codec[name]
         assert mc.decode(bytes(mc.encode(0, 0, *([0] * len(mc.signals)))))[0]
+
+
+@pytest.mark.parametrize("own_messages", [False, True])
+def test_frames_created_on_this_host_are_not_taken_for_our_own(
+    pair, codec: Codec, hw: HwConfig, own_messages: bool
+) -> None:
+    """python-can's socketcan backend marks every frame created on this host ``is_rx``
+    False (MSG_DONTROUTE) — on vcan, every answer of a simulator process. Such a frame is
+    only "ours" when the bus hands our own frames back (regression: the controller over
+    vcan ignored everything and never left INIT)."""
+    _, other = pair
+    link = ControllerLink(other, codec, hw, own_messages=own_messages)
+    n = hw.can.nodes
+    imu = codec["IMU_ANGLES"]
+    data = imu.encode(5, n["imu"], 1.5, -0.25, 1)
+    link.begin_cycle(5, 0.01)
+    link.handle(
+        can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False, is_rx=False)
+    )
+    sync = codec["SYNC"]  # what our own reflected SYNC looks like
+    own = can.Message(
+        arbitration_id=sync.frame_id,
+        data=sync.encode(5, n["controller"]),
+        is_extended_id=False,
+        is_rx=False,
+    )
+    link.handle(own)
+    f = link.frames
+    if own_messages:  # both skipped as our own frames
+        assert not f.fresh[0] and f.foreign_id == -1 and link.rx_total == 0
+    else:  # the IMU frame counts, and a SYNC someone else sent is a foreign controller
+        assert f.fresh[0] and f.phi_x == pytest.approx(math.radians(1.5))
+        assert f.foreign_id == sync.frame_id and link.rx_total == 2
+
+
+def test_the_link_follows_the_configured_own_messages_by_default(
+    pair, codec: Codec, hw: HwConfig
+) -> None:
+    _, other = pair
+    assert hw.can.receive_own_messages is False
+    imu = codec["IMU_RATES"]
+    msg = imu.message(imu.encode(0, hw.can.nodes["imu"], 1.0, 2.0))
+    msg.is_rx = False
+    link = ControllerLink(other, codec, hw)
+    link.begin_cycle(0, 0.0)
+    link.handle(msg)
+    assert link.frames.fresh[1]

@@ -247,3 +247,21 @@ def test_plan_model_mismatch_is_refused(hw: HwConfig) -> None:
         check_plan_matches_model(bad_rate, hw, "p.npz")
     with pytest.raises(PlanError, match=r"meta\.model"):
         check_plan_matches_model({"rate_hz": 500.0}, hw, "p.npz")
+
+
+def test_stop_before_arming_is_not_a_sensor_timeout(hw: HwConfig) -> None:
+    # Ctrl-C while still waiting for the nodes: INIT → STOP with sensors missing.
+    feed = Feed(hw, State.INIT)
+    feed.f.fresh[2] = False
+    for _ in range(3 * hw.safety.sensor_timeout_cycles):
+        assert feed.cycle() is None
+    feed.state = State.STOP
+    for _ in range(3 * hw.safety.sensor_timeout_cycles):
+        assert feed.cycle() is None
+    # … but once the robot was armed, a STOP still watches its sensors.
+    feed = Feed(hw, State.BALANCE)
+    assert feed.cycle() is None
+    feed.state = State.STOP
+    feed.f.fresh[2] = False
+    n, reason = feed.cycles_until_fault(100)
+    assert n == hw.safety.sensor_timeout_cycles and reason.startswith("sensor_timeout")

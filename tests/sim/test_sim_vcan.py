@@ -10,41 +10,21 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol.bus import id_filters, open_bus
 from ballbot_rt.protocol.e2e import E2EStatus, check_echo
 
+from ..vcan_support import VCAN, VCAN_MARKS
 from .harness import Controller, Frame, measure, state_feedback_currents
 
-VCAN = os.environ.get("BALLBOT_VCAN", "vcan0")
 REPO = Path(__file__).resolve().parents[2]
 CYCLIC = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
 
-
-def _vcan_unavailable() -> str | None:
-    if not hasattr(socket, "AF_CAN"):
-        return "no SocketCAN on this platform"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as exc:
-        return f"kernel has no SocketCAN (AF_CAN: {exc.strerror})"
-    if not (Path("/sys/class/net") / VCAN).exists():
-        return f"no {VCAN} interface (set $BALLBOT_VCAN or create vcan0)"
-    return None
-
-
-_REASON = _vcan_unavailable()
-pytestmark = [
-    pytest.mark.vcan,
-    pytest.mark.skipif(_REASON is not None, reason=f"needs vcan: {_REASON}"),
-]
+pytestmark = VCAN_MARKS
 
 
 class VcanController(Controller):

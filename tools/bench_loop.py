@@ -12,8 +12,9 @@
    ``time.sleep(period)`` loop, same thread, same priority, same dummy work per cycle,
    back to back in this run. For the naive loop also the drift from the ideal schedule.
 3. Lockstep real-time factor of ``run --plan plans/1m_diag.npz --sim --lockstep`` (target
-   ≥ 20×), with the share of wall time spent in python-can's virtual bus ``send`` (which
-   deep-copies every frame once per receiving handle).
+   ≥ 20×), with the share of wall time spent in the in-process bus's ``send``
+   (``ballbot_rt.protocol.inproc.InProcessBus``, python-can's virtual bus without its
+   per-receiver deepcopy).
 4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
 """
 
@@ -114,12 +115,12 @@ def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str
 
 
 def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
-    import can.interfaces.virtual as virtual
+    from ballbot_rt.protocol.inproc import InProcessBus
 
     cfg = load_config()
     plan = load_plan(REPO / "plans" / "1m_diag.npz", rate_hz=cfg.control.rate_hz)
     spent = [0.0, 0]
-    orig = virtual.VirtualBus.send
+    orig = InProcessBus.send
     perf = time.perf_counter
 
     def timed_send(self, msg, timeout=None):  # type: ignore[no-untyped-def]
@@ -130,7 +131,7 @@ def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
             spent[0] += perf() - t
             spent[1] += 1
 
-    virtual.VirtualBus.send = timed_send  # measurement only (restored below)
+    InProcessBus.send = timed_send  # type: ignore[method-assign]  # measurement only
     try:
         res = run_session(
             SessionOptions(
@@ -143,7 +144,7 @@ def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
             )
         )
     finally:
-        virtual.VirtualBus.send = orig
+        InProcessBus.send = orig  # type: ignore[method-assign]
     wall = res.result.wall_s
     sim_s = res.result.cycles * cfg.control.period_s
     return sim_s / wall, spent[0] / wall, wall / res.result.cycles * 1e6, spent[1]
@@ -201,8 +202,8 @@ def main() -> int:
         print("\n## lockstep 1m_diag (controller + simulator + CAN logger, one process)")
         rtf, bus_share, us_per_cycle, sends = lockstep_rtf(log_dir)
         print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; target ≥ 20×)")
-        print(f"   python-can VirtualBus.send: {100 * bus_share:4.1f} % of the wall time "
-              f"({sends} sends; each deep-copies the frame per receiving handle)")  # fmt: skip
+        print(f"   in-process bus send: {100 * bus_share:4.1f} % of the wall time "
+              f"({sends} sends, one frame copy per receiving handle)")  # fmt: skip
     cfg = load_config()
     bl = bus_load(Codec.from_config(cfg), cfg)
     print("\n## bus load per cycle (classic CAN, 11-bit ids)")

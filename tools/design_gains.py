@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import re
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -38,6 +36,7 @@ from ballbot_rt.config import HwConfig, PidGains, load_config
 from ballbot_rt.control import design, verify
 from ballbot_rt.control.laws import ControlParams
 from ballbot_rt.errors import ConfigError
+from ballbot_rt.fileio import atomic_path
 
 RATES_HZ = (500.0, 1000.0)
 GAIN_KEYS = ("kp", "ki", "kd")
@@ -175,17 +174,9 @@ def write_gains(path: Path, balance: PidGains, tracking: PidGains) -> None:
     except OSError as exc:
         raise ConfigError(str(path), "", f"cannot read ({exc.strerror})") from None
     new = set_gains_in_yaml(text, str(path), {"balance": balance, "tracking": tracking})
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(new)
-            f.flush()
-            os.fsync(f.fileno())
+    with atomic_path(path) as tmp:
+        tmp.write_text(new, encoding="utf-8")
         load_config(tmp)  # never install a file that does not validate
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def set_gains_in_yaml(text: str, source: str, blocks: dict[str, PidGains]) -> str:

@@ -14,19 +14,18 @@ written atomically, so an existing ``--out`` is never half-overwritten.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import io
 import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from ..config import load_config
 from ..errors import PlanError, UsageError
+from ..fileio import write_bytes_atomic
 from .common import EXIT_OK, ArgumentParser, parse_xy, run_main
 
 
@@ -136,21 +135,6 @@ class _Progress:
             self.stream.flush()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o644)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 def _render_png(plan: Any) -> bytes:
     """Paper-style figures (Fig. 6, 11, 12): body angles, ball angles, floor path, currents."""
     try:
@@ -201,7 +185,7 @@ def _finish(plan: Any, args: argparse.Namespace, progress: _Progress) -> int:
     out = Path(args.out)
     save_plan(plan, out)
     if png is not None:
-        _write_atomic(Path(args.plot), png)
+        write_bytes_atomic(Path(args.plot), png)
     res = plan.meta["planner"]["residuals"]
     progress.done(
         f"wrote {out}: t_f {plan.t_f_s:.3f} s, peak tilt {plan.meta['peaks']['tilt_deg']:.2f}°, "
@@ -305,7 +289,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     plan = load_plan(args.file)
     if out.resolve() == Path(args.file).resolve():
         raise UsageError("--out would overwrite the plan file")
-    _write_atomic(out, _render_png(plan))
+    write_bytes_atomic(out, _render_png(plan))
     return EXIT_OK
 
 

@@ -14,12 +14,9 @@ and validates everything a controller relies on before anything else sees the da
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +26,7 @@ import numpy as np
 
 from ..config import Limits
 from ..errors import PlanError
+from ..fileio import atomic_path
 
 SCHEMA = "ballbot-plan/1"
 COLUMNS = ("phi", "dphi", "ddphi", "theta", "dtheta", "pos", "vel", "tau_ff")
@@ -86,26 +84,14 @@ def save_plan(plan: Plan, path: str | Path) -> None:
     path = Path(path)
     validate_plan(plan, str(path))
     meta_json = json.dumps(plan.meta, sort_keys=True, allow_nan=False)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=directory)
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp creates 0600; a plan is a shared, readable artefact
-        with os.fdopen(fd, "wb") as fh:
-            with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-                for name, arr in (*plan.arrays().items(), ("meta", np.array(meta_json))):
-                    buf = io.BytesIO()
-                    np.lib.format.write_array(buf, np.asarray(arr, order="C"), allow_pickle=False)
-                    info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
-                    info.compress_type = zipfile.ZIP_DEFLATED
-                    info.external_attr = 0o644 << 16
-                    zf.writestr(info, buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in (*plan.arrays().items(), ("meta", np.array(meta_json))):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(arr, order="C"), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)  # fixed: reproducible
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
 
 
 # --- reading --------------------------------------------------------------------------

@@ -8,10 +8,7 @@ State changes are marked on the time axes.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import UsageError
+from ..fileio import atomic_path
 from .states import State
 from .telemetry import load_telemetry
 
@@ -144,14 +142,8 @@ def plot_run(run: RunData, png: Path) -> None:
     directory = png.parent if str(png.parent) else Path(".")
     if not directory.is_dir():
         raise UsageError(f"--plot {png}: directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f"{png.name}.tmp-", suffix=".png", dir=directory)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, png)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+        with atomic_path(png, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=110)
     finally:
         plt.close(fig)

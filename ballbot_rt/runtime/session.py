@@ -65,6 +65,11 @@ EXIT_FAULT = 3
 
 GIL_SWITCH_INTERVAL_S = 100e-6
 SIM_SENSOR_DEADLINE_FRACTION = 0.8
+#: In-process real-time simulation only: a scheduling hiccup of the shared-GIL Python
+#: process (seen: 5–10 ms stalls every few runs on a 2-vCPU VM, lateness and collect
+#: times both jump) must not read as a dead IMU or a loop that cannot keep up. The
+#: simulated drives' own watchdog (drive.watchdog_s, 50 ms) still stops the robot.
+SIM_STALL_TOLERANCE_S = 0.04
 
 _channel_numbers = itertools.count(1)
 
@@ -251,9 +256,19 @@ def run_session(opts: SessionOptions) -> SessionResult:
         # in ≈ 0.3 ms, up to ≈ 1 ms on a loaded machine — later than the robot's IMU and
         # drives. Give it SIM_SENSOR_DEADLINE_FRACTION of the period (recorded in
         # summary.json config.safety); the robot's own deadline is used everywhere else.
+        # Likewise the cycle-count budgets get SIM_STALL_TOLERANCE_S of slack.
         frac = max(cfg.safety.sensor_deadline_fraction, SIM_SENSOR_DEADLINE_FRACTION)
+        stall_cycles = round(SIM_STALL_TOLERANCE_S * cfg.control.rate_hz)
+        s = cfg.safety
         cfg = dataclasses.replace(
-            cfg, safety=dataclasses.replace(cfg.safety, sensor_deadline_fraction=frac)
+            cfg,
+            safety=dataclasses.replace(
+                s,
+                sensor_deadline_fraction=frac,
+                sensor_timeout_cycles=max(s.sensor_timeout_cycles, stall_cycles),
+                stale_limit_cycles=max(s.stale_limit_cycles, stall_cycles),
+                overrun_in_a_row=max(s.overrun_in_a_row, stall_cycles),
+            ),
         )
         opts = dataclasses.replace(opts, cfg=cfg)
     codec = Codec.from_config(cfg)

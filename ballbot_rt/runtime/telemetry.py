@@ -18,19 +18,18 @@ lockstep run is in ``summary.json`` (``wall_s``, ``real_time_factor``), not the 
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import math
 import os
 import tempfile
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..fileio import write_bytes_atomic
 from .states import State
 
 TELEMETRY_SCHEMA = "ballbot-telemetry/1"
@@ -106,29 +105,7 @@ def column_docs() -> dict[str, str]:
     return {k: v[1] for k, v in {**SCALAR_COLUMNS, **PLANE_COLUMNS}.items()}
 
 
-# --- atomic files -----------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temp path next to ``path``; on success fsync it and ``os.replace`` it."""
-    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+# --- files (atomic: ballbot_rt.fileio) -----------------------------------------------------
 
 
 def write_telemetry(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ballbot_rt import fileio
 from ballbot_rt.errors import PlanError
-from ballbot_rt.planner import planfile
 from ballbot_rt.planner.planfile import Plan, load_plan, save_plan
 
 from ..conftest import PLANS
@@ -165,7 +165,7 @@ def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch) -> None:
     def boom(*_a, **_k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(planfile.os, "replace", boom)
+    monkeypatch.setattr(fileio.os, "replace", boom)  # the rename of the atomic write fails
     with pytest.raises(OSError):
         save_plan(plan, out)
     assert out.read_bytes() == b"previous contents"

@@ -25,15 +25,28 @@ from ballbot_rt.runtime.session import SessionOptions, run_session
 from ballbot_rt.runtime.states import State
 from ballbot_rt.runtime.telemetry import load_telemetry
 
+#: A whole-process pause of the host (seen on this 2-vCPU VM every ~10 runs: 50–70 ms in
+#: which neither the loop nor the simulator thread runs) trips the simulated drives'
+#: 50 ms watchdog — correctly: a real drive would stop too. Such a run may be repeated,
+#: but only when its telemetry proves the pause; any other FAULT fails at once.
+ATTEMPTS = 3
+TIMING_REASONS = ("drive_fault: drive_x reports watchdog", "drive_fault: drive_y reports watchdog",
+                  "sensor_timeout", "overrun_in_a_row", "overrun_rate")  # fmt: skip
 
-def test_real_time_sim_completes_1m_diag(hw: HwConfig, plan_1m: Plan, tmp_path: Path) -> None:
-    res = run_session(
+
+def _host_pause_ms(res) -> float:
+    a = res.telemetry.arrays()
+    return float(max(a["lateness_ns"].max(), a["collect_ns"].max())) / 1e6
+
+
+def _run_real_time(hw: HwConfig, plan_1m: Plan, log_dir: Path):
+    return run_session(
         SessionOptions(
             cfg=hw,
             spec=RunSpec(plan=plan_1m, lockstep=False, hold_s=1.0),
             plan_path="plans/1m_diag.npz",
             sim=True,
-            log_dir=tmp_path,
+            log_dir=log_dir,
             install_signal_handlers=False,
             # as `run --sim`: SCHED_FIFO where permitted (warns and goes on if refused), the
             # garbage collector frozen and off for the run (a full collection of this test
@@ -42,6 +55,22 @@ def test_real_time_sim_completes_1m_diag(hw: HwConfig, plan_1m: Plan, tmp_path: 
             rt=RtOptions(priority=50, lock_memory=False, gc_freeze=True),
         )
     )
+
+
+def test_real_time_sim_completes_1m_diag(hw: HwConfig, plan_1m: Plan, tmp_path: Path) -> None:
+    for attempt in range(ATTEMPTS):
+        res = _run_real_time(hw, plan_1m, tmp_path / f"attempt{attempt}")
+        if res.exit_code == 0:
+            break
+        fault = res.summary["fault"]
+        pause_ms = _host_pause_ms(res)
+        # only a proven host pause longer than the watchdog / stall budget excuses a FAULT
+        assert fault["reason"].startswith(TIMING_REASONS), fault
+        assert pause_ms > 1e3 * hw.drive.watchdog_s * 0.8 or "overrun" in fault["reason"], (
+            f"timing FAULT without a host pause (longest stall {pause_ms:.1f} ms): {fault}"
+        )
+    else:
+        pytest.fail(f"{ATTEMPTS} real-time runs in a row hit host pauses; last: {fault}")
     s = res.summary
     assert res.exit_code == 0, s["fault"]
     assert s["end"] == "completed" and not s["lockstep"]

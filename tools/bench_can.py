@@ -91,8 +91,8 @@ def bench_codec(args: argparse.Namespace) -> None:
             f"{mc.name:22s} {mc.dlc:3d} {enc_us:8.3f} {ct_enc:9.2f} {ct_enc / enc_us:5.0f}x"
             f" {dec_us:8.3f} {ct_dec:9.2f} {ct_dec / dec_us:5.0f}x"
         )
-    sensors = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
-    commands = ("DRIVE_X_CMD", "DRIVE_Y_CMD")
+    sensors = codec.schedule.answers
+    commands = codec.schedule.commands
     controller = (
         totals["SYNC"][0] + sum(totals[n][1] for n in sensors) + sum(totals[n][0] for n in commands)
     )
@@ -105,10 +105,11 @@ def bench_codec(args: argparse.Namespace) -> None:
         f" (SYNC + 2 commands encoded, 4 sensor frames decoded), simulator side {plant:.2f} µs;"
         f" period {period_us:.0f} µs at {cfg.control.rate_hz:g} Hz"
     )
-    load = codec.bus_load(cfg.control.rate_hz, cfg.can.heartbeat_period_s, cfg.can.bitrate)
-    nominal = codec.bus_load(
-        cfg.control.rate_hz, cfg.can.heartbeat_period_s, cfg.can.bitrate, stuffed=False
+    sched = codec.schedule
+    bl = sched.bus_load(
+        codec, cfg.control.rate_hz, cfg.can.bitrate, len(cfg.can.nodes), cfg.can.heartbeat_period_s
     )
+    load, nominal = bl["load_percent_worst"] / 100, bl["load_percent"] / 100
     print(
         f"bus load at {cfg.control.rate_hz:g} Hz, {cfg.can.bitrate / 1e6:g} Mbit/s:"
         f" {100 * nominal:.1f} % unstuffed, {100 * load:.1f} % worst-case stuffed"

@@ -43,11 +43,10 @@ import can
 from ..errors import ConfigError, ProtocolError
 from . import crc as _crc
 from .constants import HEADER_SIGNALS
+from .schedule import MAX_DLC, Schedule
 
 if TYPE_CHECKING:
     from ..config import HwConfig
-
-MAX_DLC = 8  # classic CAN
 
 # Header layout (docs/ARCHITECTURE.md): name → (start bit, length)
 _HEADER_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4), "Sender": (12, 4)}
@@ -182,6 +181,7 @@ class Codec:
         self.by_id: dict[int, MessageCodec] = {m.frame_id: m for m in messages}
         self.database = database  # the cantools Database, ids applied (tools, tests)
         self.dbc_path = dbc_path
+        self._schedule: Schedule | None = None
 
     def __getitem__(self, name: str) -> MessageCodec:
         try:
@@ -198,22 +198,12 @@ class Codec:
     def __len__(self) -> int:
         return len(self.messages)
 
-    def bus_load(
-        self, rate_hz: float, heartbeat_period_s: float, bitrate: int, *, stuffed: bool = True
-    ) -> float:
-        """Fraction of the bus used by the cyclic traffic (DESIGN.md §4 budget).
-
-        Every cyclic message is sent once per control period except the heartbeats
-        (``HEARTBEAT_*``, once per ``heartbeat_period_s``); event messages (ESTOP) are
-        not counted. ``stuffed``: worst-case bit stuffing.
-        """
-        bits_per_s = 0.0
-        for mc in self.messages:
-            if mc.send_type == "Event":
-                continue
-            per_s = 1.0 / heartbeat_period_s if mc.name.startswith("HEARTBEAT_") else rate_hz
-            bits_per_s += per_s * frame_bits(mc.dlc, stuffed=stuffed)
-        return bits_per_s / bitrate
+    @property
+    def schedule(self) -> Schedule:
+        """The cycle schedule of this DBC (:mod:`.schedule`), derived once."""
+        if self._schedule is None:
+            self._schedule = Schedule.from_codec(self)
+        return self._schedule
 
     @classmethod
     def from_config(cls, cfg: HwConfig) -> Codec:
@@ -278,21 +268,6 @@ class Codec:
                 )
             starts[mc.crc_start] = mc.name
         return cls(messages, db, path)
-
-
-def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
-    """Bits of a classic CAN data frame with an 11-bit id, including the interframe space.
-
-    SOF 1 + id 11 + RTR 1 + IDE 1 + r0 1 + DLC 4 + data 8·n + CRC 15 + delimiters,
-    ACK, EOF 10 + IFS 3 = 47 + 8·n (111 for 8 bytes); the 34 + 8·n bits from SOF to
-    the CRC are stuffed, at worst one stuff bit per 4 after the first (135 for 8 bytes).
-    """
-    if not 0 <= dlc <= MAX_DLC:
-        raise ValueError(f"classic CAN DLC is 0..8, got {dlc}")
-    bits = 47 + 8 * dlc
-    if stuffed:
-        bits += (34 + 8 * dlc - 1) // 4
-    return bits
 
 
 def _load_database(path: Path) -> Any:

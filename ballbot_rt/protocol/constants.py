@@ -7,6 +7,7 @@ equal its value tables and signal names, so a change on one side fails the tests
 from __future__ import annotations
 
 import enum
+from typing import Any
 
 HEADER_SIGNALS: tuple[str, str, str] = ("CRC", "Counter", "Sender")
 """E2E header of every frame: CRC 0|8, Counter 8|4, Sender 12|4."""
@@ -49,6 +50,12 @@ class EstopReason(enum.IntEnum):
     DRIVE_FAULT = 10
     FALL_DETECTED = 11
     INTERNAL_ERROR = 12
+    SENSOR_INVALID = 13
+    IMU_INVALID = 14
+    ESTOP_RECEIVED = 15
+    ARM_TIMEOUT = 16
+    BUS_ERROR = 17
+    NODE_FAULT = 18
 
 
 class DriveFault(enum.IntFlag):
@@ -82,6 +89,27 @@ def fault_flags(*bits: int) -> DriveFault:
         if b:
             value |= 1 << i
     return DriveFault(value)
+
+
+def fold_fault_values(values: tuple[Any, ...], first: int) -> int:
+    """The fault bits of a decoded status tuple, starting at index ``first``, as one int.
+
+    Bit i of the result is :data:`FAULT_SIGNALS` [i] (bit 0 = overcurrent); unrolled for
+    the controller's hot path (no loop, no enum).
+    """
+    return (
+        values[first]
+        | values[first + 1] << 1
+        | values[first + 2] << 2
+        | values[first + 3] << 3
+        | values[first + 4] << 4
+        | values[first + 5] << 5
+    )
+
+
+def fault_names(flags: int) -> tuple[str, ...]:
+    """Lower-case names of the fault bits set in ``flags`` (``("watchdog",)``)."""
+    return tuple(f.name.lower() for f in DriveFault if flags & f)  # type: ignore[union-attr]
 
 
 def fault_bits(flags: int) -> tuple[int, ...]:

@@ -21,8 +21,9 @@ from typing import Any
 from ..config import HwConfig
 from ..protocol.bus import open_bus
 from ..protocol.codec import Codec
-from ..protocol.constants import NodeState, heartbeat_message
+from ..protocol.constants import NodeState
 from ..protocol.e2e import ACCEPTED, E2EReceiver, E2EStatus
+from ..protocol.schedule import CONTROLLER, counter_delta, cycle_counter
 
 
 def check_bus(
@@ -58,8 +59,9 @@ def check_bus(
             t = threading.Thread(target=robot.run, args=(stop,), daemon=True)
             t.start()
             threads.append(t)
-        sync = codec["SYNC"]
-        me = cfg.can.nodes["controller"]
+        sched = codec.schedule
+        sync = codec[sched.sync]
+        me = cfg.can.nodes[CONTROLLER]
         period_ns = round(1e9 / cfg.control.rate_hz)
         t0 = time.monotonic_ns()
         end = t0 + int(duration_s * 1e9)
@@ -70,7 +72,7 @@ def check_bus(
             if now >= end:
                 break
             if send_sync and now >= next_sync:
-                sync_counter = k & 0xF
+                sync_counter = cycle_counter(k)
                 bus.send(sync.message(sync.encode(k, me)))
                 k += 1
                 next_sync += period_ns
@@ -101,7 +103,8 @@ def check_bus(
                 continue
             node = id_to_node.get(sender, f"unknown({sender})")
             st["senders"][node] = st["senders"].get(node, 0) + 1
-            expected = _expected_sender(mc.name, cfg)
+            expected_node = sched.senders.get(mc.name)
+            expected = None if expected_node is None else cfg.can.nodes.get(expected_node)
             if expected is not None and sender != expected:
                 st["wrong_sender"] += 1
                 continue
@@ -114,12 +117,12 @@ def check_bus(
             # observation — this checker is not real-time — not an E2E error).
             if (
                 send_sync
-                and mc.name in _CYCLIC
+                and mc.name in sched.answers
                 and sync_counter >= 0
-                and (sync_counter - counter) & 0xF not in (0, 1)
+                and counter_delta(sync_counter, counter) not in (0, 1)
             ):
                 st["late"] += 1
-            if mc.name.startswith("HEARTBEAT_"):
+            if mc.name == sched.heartbeats.get(node):
                 hb_state[node] = values[3]
                 hb_count[node] = hb_count.get(node, 0) + 1
     finally:
@@ -150,7 +153,7 @@ def check_bus(
         for s in per_msg.values()
     )
     # The controller's node is expected absent during a check (we are not running one).
-    others = [n for n in nodes if n != "controller"]
+    others = [n for n in nodes if n != CONTROLLER]
     ok = all(nodes[n]["present"] for n in others) and e2e_errors == 0
     faulted = [n for n in others if nodes[n]["state"] == "FAULT"]
     return {
@@ -165,28 +168,6 @@ def check_bus(
         "nodes_in_fault": faulted,
         "ok": ok and not faulted,
     }
-
-
-_CYCLIC = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
-_SENDER_OF = {
-    "IMU_ANGLES": "imu",
-    "IMU_RATES": "imu",
-    "DRIVE_X_STATUS": "drive_x",
-    "DRIVE_Y_STATUS": "drive_y",
-    "SYNC": "controller",
-    "DRIVE_X_CMD": "controller",
-    "DRIVE_Y_CMD": "controller",
-}
-
-
-def _expected_sender(message: str, cfg: HwConfig) -> int | None:
-    node = _SENDER_OF.get(message)
-    if node is None:
-        for n in cfg.can.nodes:
-            if message == heartbeat_message(n):
-                node = n
-                break
-    return None if node is None else cfg.can.nodes.get(node)
 
 
 def format_check(r: dict[str, Any]) -> str:
@@ -212,7 +193,7 @@ def format_check(r: dict[str, Any]) -> str:
         )
     verdict = "OK" if r["ok"] else "NOT OK"
     why = []
-    missing = [n for n, v in r["nodes"].items() if n != "controller" and not v["present"]]
+    missing = [n for n, v in r["nodes"].items() if n != CONTROLLER and not v["present"]]
     if missing:
         why.append("missing: " + ", ".join(missing))
     if r["e2e_errors"]:

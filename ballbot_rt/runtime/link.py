@@ -42,13 +42,15 @@ import can
 
 from ..config import HwConfig
 from ..protocol.codec import Codec
-from ..protocol.constants import IMU_STATUS_VALID, heartbeat_message
+from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
+from ..protocol.schedule import CONTROLLER, cycle_counter, next_counter
 
-#: The cyclic frames of one cycle, in the order of ``CycleFrames.fresh`` and ``valid_mask``.
-CYCLIC_MESSAGES = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
-_CYCLIC_SENDER = ("imu", "imu", "drive_x", "drive_y")
-_ALL_FRESH = (1 << len(CYCLIC_MESSAGES)) - 1
+# The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y —
+# validated against the DBC) index ``CycleFrames.fresh`` and the telemetry's valid_mask.
+_N_ANSWERS = 4
+_ALL_FRESH = (1 << _N_ANSWERS) - 1
+_HEADER_VALUES = 3  # crc_ok, counter, sender precede the payload in a decoded tuple
 
 # Dispatch codes (small ints: a dict lookup + an if-chain on the hot path).
 _K_IMU_ANGLES = 0
@@ -102,7 +104,7 @@ class CycleFrames:
     )
 
     def __init__(self, n_nodes: int) -> None:
-        n = len(CYCLIC_MESSAGES)
+        n = _N_ANSWERS
         self.fresh = [False] * n
         self.stale = [False] * n
         self.fresh_mask = 0
@@ -132,7 +134,7 @@ class CycleFrames:
 
     @property
     def frames_missing(self) -> int:
-        return len(CYCLIC_MESSAGES) - self.fresh_mask.bit_count()
+        return _N_ANSWERS - self.fresh_mask.bit_count()
 
 
 class ControllerLink:
@@ -147,8 +149,10 @@ class ControllerLink:
         # is_rx False "ours" (see the module docstring).
         self._skip_own = cfg.can.receive_own_messages if own_messages is None else own_messages
         nodes = cfg.can.nodes
-        self.node_id = nodes["controller"]
-        self.node_names = tuple(n for n in nodes if n != "controller")
+        sched = codec.schedule
+        self.schedule = sched
+        self.node_id = nodes[CONTROLLER]
+        self.node_names = tuple(n for n in nodes if n != CONTROLLER)
         self._counts_to_rad = _TWO_PI / cfg.drive.encoder_counts_per_rev
         self.frames = CycleFrames(len(self.node_names))
         self.sync_counter = 0
@@ -162,25 +166,26 @@ class ControllerLink:
         self._dispatch: dict[int, tuple[int, Any, int, int]] = {}
         # cyclic: (kind, codec, expected sender, index)
         self._rx: list[E2EReceiver] = []
-        for i, name in enumerate(CYCLIC_MESSAGES):
+        for i, name in enumerate(sched.answers):
             mc = codec[name]
-            sender = nodes[_CYCLIC_SENDER[i]]
+            sender = nodes[sched.answer_nodes[i]]
             self._rx.append(E2EReceiver(sender, cfg.can.max_delta_counter))
             self._dispatch[mc.frame_id] = (i, mc, sender, i)
         for j, node in enumerate(self.node_names):
-            mc = codec[heartbeat_message(node)]
+            mc = codec[sched.heartbeats[node]]
             self._dispatch[mc.frame_id] = (_K_HEARTBEAT, mc, nodes[node], j)
-        estop = codec["ESTOP"]
+        estop = codec[sched.estop]
         self._dispatch[estop.frame_id] = (_K_ESTOP, estop, -1, 0)
-        own = ("SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD", heartbeat_message("controller"))
-        for name in own:
+        for name in sched.controller_sends:
             mc = codec[name]
             self._dispatch[mc.frame_id] = (_K_OWN, mc, self.node_id, 0)
+        status_signals = codec[sched.answers[_K_DRIVE_X]].signal_names
+        self._fault_first = _HEADER_VALUES + status_signals.index(FAULT_SIGNALS[0])
 
-        self._sync = codec["SYNC"]
-        self._cmd_x = codec["DRIVE_X_CMD"]
-        self._cmd_y = codec["DRIVE_Y_CMD"]
-        self._hb = codec[heartbeat_message("controller")]
+        self._sync = codec[sched.sync]
+        self._cmd_x = codec[sched.commands[0]]
+        self._cmd_y = codec[sched.commands[1]]
+        self._hb = codec[sched.heartbeats[CONTROLLER]]
         self._estop = estop
         self._msg_sync = self._sync.message(bytes(self._sync.dlc))
         self._msg_cmd_x = self._cmd_x.message(bytes(self._cmd_x.dlc))
@@ -211,7 +216,7 @@ class ControllerLink:
         f.estop_sender = -1
         f.tx_errors = 0
         f.unknown_frames = 0
-        self.sync_counter = cycle & 0xF
+        self.sync_counter = cycle_counter(cycle)
         self._t = t
 
     def send_sync(self) -> None:
@@ -224,11 +229,11 @@ class ControllerLink:
         self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
 
     def send_heartbeat(self, node_state: int) -> None:
-        self._hb_counter = (self._hb_counter + 1) & 0xF
+        self._hb_counter = next_counter(self._hb_counter)
         self._put(self._msg_hb, self._hb.encode(self._hb_counter, self.node_id, node_state))
 
     def send_estop(self, reason: int) -> None:
-        self._estop_counter = (self._estop_counter + 1) & 0xF
+        self._estop_counter = next_counter(self._estop_counter)
         self._put(self._msg_estop, self._estop.encode(self._estop_counter, self.node_id, reason))
 
     def _put(self, msg: can.Message, data: bytes) -> None:
@@ -331,12 +336,12 @@ class ControllerLink:
                 f.theta_x = values[3] * self._counts_to_rad
                 f.dtheta_x = values[4]
                 f.drive_state_x = values[5]
-                f.fault_bits_x = _fold_bits(values)
+                f.fault_bits_x = fold_fault_values(values, self._fault_first)
             else:
                 f.theta_y = values[3] * self._counts_to_rad
                 f.dtheta_y = values[4]
                 f.drive_state_y = values[5]
-                f.fault_bits_y = _fold_bits(values)
+                f.fault_bits_y = fold_fault_values(values, self._fault_first)
         elif kind == _K_HEARTBEAT:
             if sender != expected:
                 if f.wrong_sender_id < 0:
@@ -348,15 +353,3 @@ class ControllerLink:
             f.heard[index] = True
         elif kind == _K_ESTOP and f.estop_sender < 0:
             f.estop_sender = sender
-
-
-def _fold_bits(values: tuple[Any, ...]) -> int:
-    """Fault bits 6..11 of a decoded DRIVE_*_STATUS into one int (bit 0 = overcurrent)."""
-    return (
-        values[6]
-        | values[7] << 1
-        | values[8] << 2
-        | values[9] << 3
-        | values[10] << 4
-        | values[11] << 5
-    )

@@ -44,37 +44,15 @@ import can
 from ..config import HwConfig
 from ..control.laws import BallbotController, ControlParams
 from ..planner.planfile import Plan
-from ..protocol.constants import EstopReason, NodeState
-from .link import CYCLIC_MESSAGES, ControllerLink
+from ..protocol.constants import NodeState
+from .link import ControllerLink
+from .reasons import Fault, FaultReason
 from .safety import SafetyMonitor
 from .states import State, StateMachine
 from .telemetry import Telemetry
 
 LINGER_CYCLES = 2
 ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration
-
-# Fault reason prefix → ESTOP.Reason on the wire.
-_ESTOP_REASONS = {
-    "tilt_limit": EstopReason.TILT_LIMIT,
-    "tilt_rate_limit": EstopReason.TILT_RATE_LIMIT,
-    "sensor_timeout": EstopReason.SENSOR_TIMEOUT,
-    "stale": EstopReason.STALE_DATA,
-    "crc_error_budget": EstopReason.E2E_ERRORS,
-    "wrong_sender": EstopReason.E2E_ERRORS,
-    "foreign_command": EstopReason.E2E_ERRORS,
-    "heartbeat_timeout": EstopReason.HEARTBEAT_LOST,
-    "node_fault": EstopReason.HEARTBEAT_LOST,
-    "overrun_in_a_row": EstopReason.OVERRUN,
-    "overrun_rate": EstopReason.OVERRUN,
-    "tracking_error": EstopReason.TRACKING_ERROR,
-    "drive_fault": EstopReason.DRIVE_FAULT,
-    "internal_error": EstopReason.INTERNAL_ERROR,
-}
-
-
-def estop_reason(fault_reason: str) -> int:
-    return int(_ESTOP_REASONS.get(fault_reason.split(":", 1)[0], EstopReason.UNSPECIFIED))
-
 
 # --- clocks -------------------------------------------------------------------------------
 
@@ -218,7 +196,7 @@ class ControlLoop:
             plan_duration_s=None if plan is None else float(plan.t[-1]),
             balance_duration_s=spec.balance_duration_s,
         )
-        self.safety = SafetyMonitor(cfg, CYCLIC_MESSAGES, link.node_names)
+        self.safety = SafetyMonitor(cfg, link.schedule.answers, link.node_names)
         self.params = ControlParams.from_config(cfg, feedforward=spec.feedforward)
         self.ctrl = BallbotController(self.params)
         self.stop_request: str | None = None  # set from a signal handler: "SIGINT", …
@@ -357,7 +335,7 @@ class ControlLoop:
                     else:
                         link.collect(deadline_ns + sensor_ns, now_ns)
                 except can.CanError as exc:
-                    sm.fault(k, f"bus_error: receiving failed ({exc})")
+                    sm.fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
                 t_in = 0 if lockstep else now_ns()
 
                 # --- measurements ---------------------------------------------------------
@@ -394,10 +372,12 @@ class ControlLoop:
                 if state is not State.FAULT and linger < 0:
                     reason = safety.check(t, state, f, overrun=overrun, tracking_error_m=track_err)
                     if reason is None and f.tx_errors >= 2:
-                        reason = f"bus_error: {f.tx_errors} frames could not be sent"
+                        reason = Fault(
+                            FaultReason.BUS_ERROR, f"{f.tx_errors} frames could not be sent"
+                        )
                     if reason is not None:
                         sm.fault(k, reason)
-                        link.send_estop(estop_reason(reason))
+                        link.send_estop(int(reason.reason.estop))
                         estop_repeat = 1
 
                 # --- state machine --------------------------------------------------------
@@ -410,7 +390,7 @@ class ControlLoop:
                     )
                     new = sm.state
                     if new is State.FAULT:  # arming timed out
-                        link.send_estop(estop_reason(sm.fault_reason))
+                        link.send_estop(int(sm.fault_reason.reason.estop))
                         estop_repeat = 1
                     elif new is not prev:
                         if new is State.BALANCE:
@@ -469,7 +449,7 @@ class ControlLoop:
                 link.send_commands(cx, cy, enable)
                 t_cmd = 0 if lockstep else now_ns()
                 if estop_repeat and sm.state is State.FAULT and k > sm.fault_cycle:
-                    link.send_estop(estop_reason(sm.fault_reason))
+                    link.send_estop(int(sm.fault_reason.reason.estop))
                     estop_repeat = 0
                 if poll is not None:
                     poll()
@@ -530,7 +510,7 @@ class ControlLoop:
                         linger -= 1
                 if k >= capacity:  # cannot happen by sizing; never write past the buffer
                     if sm.state is not State.FAULT:
-                        sm.fault(k - 1, "internal_error: telemetry buffer full")
+                        sm.fault(k - 1, Fault(FaultReason.INTERNAL_ERROR, "telemetry buffer full"))
                     break
 
                 # --- next deadline: skip whole missed periods -----------------------------
@@ -553,10 +533,10 @@ class ControlLoop:
             # Bug or interrupt inside the loop: make the robot safe before anything else.
             try:
                 link.send_commands(0.0, 0.0, False)
-                link.send_estop(int(EstopReason.INTERNAL_ERROR))
+                link.send_estop(int(FaultReason.INTERNAL_ERROR.estop))
             finally:
                 if sm.state is not State.FAULT:
-                    sm.fault(k, f"internal_error: {type(exc).__name__}: {exc}")
+                    sm.fault(k, Fault(FaultReason.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}"))
                 result_end = "internal_error"
                 tel.n = k
             raise

@@ -7,27 +7,8 @@ with what arrived this cycle, the loop passes it here with the cycle's timing, a
 failed. Counters live in preallocated lists / ring buffers; nothing is allocated per cycle
 unless a check fails (the reason text is built once, on the fault).
 
-Reasons (the part before ``:`` is stable and is what tests and tools match on):
-
-==========================  ===========================================================
-``tilt_limit``              |φ| > ``tilt_limit_deg`` while balancing
-``tilt_rate_limit``         |φ̇| > ``tilt_rate_limit_dps`` while balancing
-``sensor_timeout``          a cyclic frame not received valid for ``sensor_timeout_cycles``
-``stale``                   a cyclic frame repeated / old counter ``stale_limit_cycles`` in a row
-``crc_error_budget``        more than ``crc_error_budget`` CRC errors within one second
-``wrong_sender``            a sensor frame whose E2E sender is not the configured node
-``drive_fault``             drive status reports DriveState=fault or a fault bit
-``imu_invalid``             IMU status "valid" bit cleared after arming
-``heartbeat_timeout``       a node's heartbeat not heard for ``heartbeat_timeout_s``
-``node_fault``              a node's heartbeat reports NodeState=fault
-``estop_received``          another node broadcast an emergency stop
-``overrun_in_a_row``        ``overrun_in_a_row`` consecutive overrunning cycles
-``overrun_rate``            more than ``overrun_per_second`` overruns within one second
-``sensor_invalid_value``    NaN/inf or out of the plausible range (``sensor_max_*``)
-``foreign_command``         a frame on our own ids (SYNC, commands, our heartbeat) or with
-                            our sender id: someone else is driving the motors
-``tracking_error``          |pos − pos_ref| > ``max_tracking_error_m`` in TRACK/HOLD
-==========================  ===========================================================
+Reasons: :class:`~ballbot_rt.runtime.reasons.FaultReason` (one per check, with its ESTOP
+code); the FAULT text starts with the reason's lower-case name.
 
 Plan/model mismatch is refused before the start (:func:`check_plan_matches_model`, a
 :class:`~ballbot_rt.errors.PlanError`, exit 2): a plan is only valid for the model it was
@@ -40,16 +21,16 @@ import math
 from typing import TYPE_CHECKING, Any
 
 from ..errors import PlanError
+from ..protocol.constants import DriveState, NodeState, fault_names
+from .reasons import Fault, FaultReason
 from .states import State
 
 if TYPE_CHECKING:
     from ..config import HwConfig
     from .link import CycleFrames
 
-#: Fault bits of DRIVE_*_STATUS in bit order (bit 0 = FaultOvercurrent), ARCHITECTURE.md.
-DRIVE_FAULT_BIT_NAMES = ("overcurrent", "overtemp", "encoder", "watchdog", "estop", "undervoltage")
-DRIVE_STATE_FAULT = 2
-NODE_STATE_FAULT = 4
+DRIVE_STATE_FAULT = int(DriveState.FAULT)  # plain ints: compared on the per-cycle path
+NODE_STATE_FAULT = int(NodeState.FAULT)
 
 #: Relative tolerance for "the plan was made for this model" (the planner stores the exact
 #: floats it used; anything beyond rounding is another robot).
@@ -163,8 +144,8 @@ class SafetyMonitor:
         *,
         overrun: bool,
         tracking_error_m: float,
-    ) -> str | None:
-        """Run every check for this cycle; the first failure's reason, else ``None``.
+    ) -> Fault | None:
+        """Run every check for this cycle; the first failure's :class:`Fault`, else ``None``.
 
         Counters are updated before any reason is returned, so the bookkeeping is the same
         whichever check fires first.
@@ -192,35 +173,39 @@ class SafetyMonitor:
 
         # --- someone else on the bus ----------------------------------------------------
         if f.foreign_id >= 0:
-            return (
-                f"foreign_command: frame id 0x{f.foreign_id:03X} from sender {f.foreign_sender} "
-                "on an id only this controller sends — another node is driving the motors"
+            return Fault(
+                FaultReason.FOREIGN_COMMAND,
+                f"frame id 0x{f.foreign_id:03X} from sender {f.foreign_sender} "
+                "on an id only this controller sends — another node is driving the motors",
             )
         if f.wrong_sender_id >= 0:
-            return (
-                f"wrong_sender: frame id 0x{f.wrong_sender_id:03X} carries sender "
-                f"{f.wrong_sender} (expected the configured node)"
+            return Fault(
+                FaultReason.WRONG_SENDER,
+                f"frame id 0x{f.wrong_sender_id:03X} carries sender "
+                f"{f.wrong_sender} (expected the configured node)",
             )
         if f.estop_sender >= 0:
-            return f"estop_received: emergency stop from node {f.estop_sender}"
+            return Fault(FaultReason.ESTOP_RECEIVED, f"emergency stop from node {f.estop_sender}")
 
         # --- frame integrity -----------------------------------------------------------
         if crc_in_window > self.crc_budget:
-            return (
-                f"crc_error_budget: {crc_in_window} CRC errors within 1 s "
-                f"(budget {self.crc_budget})"
+            return Fault(
+                FaultReason.CRC_ERROR_BUDGET,
+                f"{crc_in_window} CRC errors within 1 s (budget {self.crc_budget})",
             )
         if armed:
             for i in range(len(invalid_run)):
                 if stale_run[i] >= self._stale_limit:
-                    return (
-                        f"stale: {self._names[i]} repeated/old counter for "
-                        f"{stale_run[i]} cycles (limit {self._stale_limit})"
+                    return Fault(
+                        FaultReason.STALE,
+                        f"{self._names[i]} repeated/old counter for "
+                        f"{stale_run[i]} cycles (limit {self._stale_limit})",
                     )
                 if invalid_run[i] >= self._timeout_cycles:
-                    return (
-                        f"sensor_timeout: no valid {self._names[i]} for {invalid_run[i]} "
-                        f"cycles (limit {self._timeout_cycles})"
+                    return Fault(
+                        FaultReason.SENSOR_TIMEOUT,
+                        f"no valid {self._names[i]} for {invalid_run[i]} "
+                        f"cycles (limit {self._timeout_cycles})",
                     )
 
         # --- values (of frames that arrived valid this cycle) ----------------------------
@@ -228,7 +213,7 @@ class SafetyMonitor:
         if bad is not None:
             return bad
         if armed and fresh[0] and not f.imu_valid:
-            return "imu_invalid: IMU status reports its data not valid"
+            return Fault(FaultReason.IMU_INVALID, "IMU status reports its data not valid")
 
         # --- drives and nodes ----------------------------------------------------------
         if fresh[2] and (f.fault_bits_x or f.drive_state_x == DRIVE_STATE_FAULT):
@@ -239,20 +224,25 @@ class SafetyMonitor:
         node_state = f.node_state
         for j in range(len(hb)):
             if armed and t - hb[j] > self._heartbeat_timeout_s:
-                return (
-                    f"heartbeat_timeout: no heartbeat from {self._node_names[j]} for "
-                    f"{t - hb[j]:.3f} s (limit {self._heartbeat_timeout_s:g} s)"
+                return Fault(
+                    FaultReason.HEARTBEAT_TIMEOUT,
+                    f"no heartbeat from {self._node_names[j]} for "
+                    f"{t - hb[j]:.3f} s (limit {self._heartbeat_timeout_s:g} s)",
                 )
             if node_state[j] == NODE_STATE_FAULT:
-                return f"node_fault: {self._node_names[j]} heartbeat reports state=fault"
+                return Fault(
+                    FaultReason.NODE_FAULT, f"{self._node_names[j]} heartbeat reports state=fault"
+                )
 
         # --- timing ----------------------------------------------------------------------
         if self._overrun_run >= self._overrun_in_a_row:
-            return f"overrun_in_a_row: {self._overrun_run} consecutive cycles overran"
+            return Fault(
+                FaultReason.OVERRUN_IN_A_ROW, f"{self._overrun_run} consecutive cycles overran"
+            )
         if overruns_in_window > self._overrun_per_second:
-            return (
-                f"overrun_rate: {overruns_in_window} overruns within 1 s "
-                f"(limit {self._overrun_per_second})"
+            return Fault(
+                FaultReason.OVERRUN_RATE,
+                f"{overruns_in_window} overruns within 1 s (limit {self._overrun_per_second})",
             )
 
         # --- the robot -------------------------------------------------------------------
@@ -264,24 +254,27 @@ class SafetyMonitor:
         ):
             lim = self._tilt_limit_rad
             if abs(f.phi_x) > lim or abs(f.phi_y) > lim:
-                return (
-                    f"tilt_limit: tilt ({math.degrees(f.phi_x):.2f}°, "
-                    f"{math.degrees(f.phi_y):.2f}°) beyond ±{math.degrees(lim):g}°"
+                return Fault(
+                    FaultReason.TILT_LIMIT,
+                    f"tilt ({math.degrees(f.phi_x):.2f}°, "
+                    f"{math.degrees(f.phi_y):.2f}°) beyond ±{math.degrees(lim):g}°",
                 )
             rlim = self._tilt_rate_limit_radps
             if abs(f.dphi_x) > rlim or abs(f.dphi_y) > rlim:
-                return (
-                    f"tilt_rate_limit: tilt rate ({math.degrees(f.dphi_x):.1f}, "
-                    f"{math.degrees(f.dphi_y):.1f}) °/s beyond ±{math.degrees(rlim):g} °/s"
+                return Fault(
+                    FaultReason.TILT_RATE_LIMIT,
+                    f"tilt rate ({math.degrees(f.dphi_x):.1f}, "
+                    f"{math.degrees(f.dphi_y):.1f}) °/s beyond ±{math.degrees(rlim):g} °/s",
                 )
         if (state is State.TRACK or state is State.HOLD) and tracking_error_m > self._max_track_m:
-            return (
-                f"tracking_error: {tracking_error_m:.3f} m from the plan "
-                f"(limit {self._max_track_m:g} m) — plan/model mismatch or obstruction"
+            return Fault(
+                FaultReason.TRACKING_ERROR,
+                f"{tracking_error_m:.3f} m from the plan "
+                f"(limit {self._max_track_m:g} m) — plan/model mismatch or obstruction",
             )
         return None
 
-    def _bad_value(self, f: CycleFrames) -> str | None:
+    def _bad_value(self, f: CycleFrames) -> Fault | None:
         """NaN/inf or implausible values in this cycle's fresh frames.
 
         Written as ``not (|v| <= limit)``, which is also true for NaN.
@@ -289,22 +282,25 @@ class SafetyMonitor:
         fresh = f.fresh
         amax = self._max_angle_rad
         if fresh[0] and not (abs(f.phi_x) <= amax and abs(f.phi_y) <= amax):
-            return _value_reason("IMU_ANGLES", f.phi_x, f.phi_y, math.degrees(amax), "°")
+            return _value_reason(self._names[0], f.phi_x, f.phi_y, math.degrees(amax), "°")
         rmax = self._max_rate_radps
         if fresh[1] and not (abs(f.dphi_x) <= rmax and abs(f.dphi_y) <= rmax):
-            return _value_reason("IMU_RATES", f.dphi_x, f.dphi_y, math.degrees(rmax), "°/s")
+            return _value_reason(self._names[1], f.dphi_x, f.dphi_y, math.degrees(rmax), "°/s")
         bmax = self._max_ball_radps
         if fresh[2] and not (abs(f.dtheta_x) <= bmax and math.isfinite(f.theta_x)):
-            return _value_reason("DRIVE_X_STATUS", f.theta_x, f.dtheta_x, bmax, "rad/s")
+            return _value_reason(self._names[2], f.theta_x, f.dtheta_x, bmax, "rad/s")
         if fresh[3] and not (abs(f.dtheta_y) <= bmax and math.isfinite(f.theta_y)):
-            return _value_reason("DRIVE_Y_STATUS", f.theta_y, f.dtheta_y, bmax, "rad/s")
+            return _value_reason(self._names[3], f.theta_y, f.dtheta_y, bmax, "rad/s")
         return None
 
 
-def _value_reason(name: str, a: float, b: float, limit: float, unit: str) -> str:
-    return f"sensor_invalid_value: {name} = ({a!r}, {b!r}) not finite or beyond ±{limit:g} {unit}"
+def _value_reason(name: str, a: float, b: float, limit: float, unit: str) -> Fault:
+    return Fault(
+        FaultReason.SENSOR_INVALID_VALUE,
+        f"{name} = ({a!r}, {b!r}) not finite or beyond ±{limit:g} {unit}",
+    )
 
 
-def _drive_reason(axis: str, bits: int) -> str:
-    names = [n for b, n in enumerate(DRIVE_FAULT_BIT_NAMES) if bits >> b & 1]
-    return f"drive_fault: {axis} reports {','.join(names) or 'DriveState=fault'}"
+def _drive_reason(axis: str, bits: int) -> Fault:
+    names = fault_names(bits)
+    return Fault(FaultReason.DRIVE_FAULT, f"{axis} reports {','.join(names) or 'DriveState=fault'}")

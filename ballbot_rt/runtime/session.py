@@ -41,10 +41,10 @@ from ..config import HwConfig, config_to_dict
 from ..errors import UsageError
 from ..protocol.bus import id_filters, open_bus
 from ..protocol.codec import Codec
-from ..protocol.constants import heartbeat_message
 from . import rtsetup
-from .link import CYCLIC_MESSAGES, ControllerLink
+from .link import ControllerLink
 from .loop import ControlLoop, MonotonicClock, RunResult, RunSpec, SimulatedClock, Stall
+from .reasons import Fault, FaultReason
 from .safety import check_plan_matches_model
 from .states import State
 from .telemetry import (
@@ -167,45 +167,10 @@ def make_run_dir(log_dir: Path | str, name: str) -> Path:
 
 
 def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
-    """Bus load of the cycle schedule from the DLCs (classic CAN, 11-bit ids).
-
-    Bits of a data frame with n bytes: 47 + 8n nominal (SOF…EOF + 3 bit intermission);
-    worst-case bit stuffing adds ⌊(34 + 8n − 1)/4⌋ (the 34 + 8n bits SOF…CRC are stuffed).
-    An 8-byte frame: 111 nominal, 135 worst case (DESIGN.md §4).
-    """
-
-    def bits(n: int) -> tuple[int, int]:
-        nominal = 47 + 8 * n
-        return nominal, nominal + (34 + 8 * n - 1) // 4
-
-    per_cycle = ("SYNC", *CYCLIC_MESSAGES, "DRIVE_X_CMD", "DRIVE_Y_CMD")
-    rate = cfg.control.rate_hz
-    nom = worst = 0
-    frames = []
-    for name in per_cycle:
-        mc = codec[name]
-        b_nom, b_worst = bits(mc.dlc)
-        nom += b_nom
-        worst += b_worst
-        frames.append({"name": name, "dlc": mc.dlc, "bits": b_nom, "bits_worst": b_worst})
-    hb_per_s = len(cfg.can.nodes) / cfg.can.heartbeat_period_s
-    hb_bits = bits(codec[heartbeat_message("controller")].dlc)
-    bitrate = cfg.can.bitrate
-    load_nom = (nom * rate + hb_per_s * hb_bits[0]) / bitrate
-    load_worst = (worst * rate + hb_per_s * hb_bits[1]) / bitrate
-    return {
-        "rate_hz": rate,
-        "bitrate": bitrate,
-        "frames_per_cycle": len(per_cycle),
-        "bits_per_cycle": nom,
-        "bits_per_cycle_worst": worst,
-        "cycle_time_us": nom / bitrate * 1e6,
-        "cycle_time_us_worst": worst / bitrate * 1e6,
-        "heartbeats_per_s": hb_per_s,
-        "load_percent": 100.0 * load_nom,
-        "load_percent_worst": 100.0 * load_worst,
-        "frames": frames,
-    }
+    """Bus load of this robot's cycle schedule at its rate and bitrate (protocol/schedule)."""
+    return codec.schedule.bus_load(
+        codec, cfg.control.rate_hz, cfg.can.bitrate, len(cfg.can.nodes), cfg.can.heartbeat_period_s
+    )
 
 
 class _StatusLine(threading.Thread):
@@ -278,9 +243,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
     else:
         interface = opts.interface
         channel = opts.channel
-    wanted = [codec[n].frame_id for n in CYCLIC_MESSAGES]
-    wanted += [codec[heartbeat_message(n)].frame_id for n in cfg.can.nodes]
-    wanted += [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD")]
+    wanted = codec.schedule.controller_rx_ids(codec, cfg.can.nodes)
     iface_eff = interface or cfg.can.interface
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
     # The controller never needs its own frames back (with them, socketcan could not tell
@@ -393,7 +356,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
             cycles=tel.n,
             state=State.FAULT,
             end_reason="internal_error",
-            fault_reason=f"internal_error: {type(error).__name__}: {error}",
+            fault_reason=Fault(FaultReason.INTERNAL_ERROR, f"{type(error).__name__}: {error}"),
             fault_cycle=tel.n,
             final_position_error_m=math.nan,
             overruns=int(np.count_nonzero(tel.column("skipped_periods"))),
@@ -411,7 +374,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
         "sim": opts.sim,
         "mode": opts.mode,
         "plan": opts.plan_path,
-        "cyclic_messages": list(CYCLIC_MESSAGES),
+        "cyclic_messages": list(codec.schedule.answers),
         "states": [s.name for s in State],
         "columns": column_docs(),
     }

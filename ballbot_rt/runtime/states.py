@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import enum
 
+from .reasons import Fault, FaultReason
+
 
 class State(enum.IntEnum):
     INIT = 0
@@ -86,7 +88,7 @@ class StateMachine:
         self._upright_since: float | None = None
         self.tracking_started = False
         self.done = False  # STOP ramp finished (or FAULT): the run may end
-        self.fault_reason = ""
+        self.fault_reason: Fault | str = ""  # "" until a FAULT
         self.fault_cycle = -1
         self.end_reason = ""  # why STOP was entered: "completed", "SIGINT", …
         self.stop_ramp_from = 1.0  # current scale when STOP began (1.0 from a balancing state)
@@ -156,12 +158,12 @@ class StateMachine:
             self.stop_ramp_from = 0.0
             self.done = True
 
-    def fault(self, cycle: int, reason: str) -> None:
-        """Enter FAULT (first reason wins; FAULT is terminal)."""
+    def fault(self, cycle: int, fault: Fault) -> None:
+        """Enter FAULT (first fault wins; FAULT is terminal)."""
         if self.state is State.FAULT:
             return
         self.state = State.FAULT
-        self.fault_reason = reason
+        self.fault_reason = fault
         self.fault_cycle = cycle
         self.end_reason = "fault"
         self.done = True
@@ -199,4 +201,4 @@ class StateMachine:
         self._upright_since = None
 
     def _arm_fault(self, cycle: int, why: str) -> None:
-        self.fault(cycle, f"arm_timeout: {why} after {self._arm_timeout_s:g} s")
+        self.fault(cycle, Fault(FaultReason.ARM_TIMEOUT, f"{why} after {self._arm_timeout_s:g} s"))

@@ -48,6 +48,8 @@ from typing import TYPE_CHECKING, Any
 
 from ..config import FaultSpec, HwConfig
 from ..errors import BallbotError, ConfigError, UsageError
+from ..protocol import schedule as _schedule
+from ..protocol.constants import DriveFault
 
 if TYPE_CHECKING:
     from ..protocol.codec import Codec
@@ -66,24 +68,19 @@ __all__ = [
     "resolve_faults",
 ]
 
-SIM_NODES: tuple[str, ...] = ("imu", "drive_x", "drive_y")
+SIM_NODES: tuple[str, ...] = tuple(_schedule.NODE_MESSAGES)
 """The nodes the simulator plays (names as in ``can.nodes``)."""
 
 DRIVE_NODES: tuple[str, ...] = ("drive_x", "drive_y")
-NODE_MESSAGES: dict[str, tuple[str, ...]] = {
-    "imu": ("IMU_ANGLES", "IMU_RATES", "HEARTBEAT_IMU"),
-    "drive_x": ("DRIVE_X_STATUS", "HEARTBEAT_DRIVE_X"),
-    "drive_y": ("DRIVE_Y_STATUS", "HEARTBEAT_DRIVE_Y"),
-}
-"""What each simulated node transmits (``msg=`` of drop / corrupt)."""
-MEASUREMENTS: dict[str, tuple[str, ...]] = {
-    "imu": ("Pitch", "Roll", "PitchRate", "RollRate"),
-    "drive_x": ("Position", "Velocity"),
-    "drive_y": ("Position", "Velocity"),
-}
-"""The measurement signals of each node's cyclic frames (``signal=`` of nan)."""
-DRIVE_FAULT_BITS: tuple[str, ...] = ("overcurrent", "overtemp", "encoder", "undervoltage")
-COMMAND_MESSAGES: tuple[str, ...] = ("DRIVE_X_CMD", "DRIVE_Y_CMD")
+NODE_MESSAGES = _schedule.NODE_MESSAGES  # what each node transmits (``msg=`` of drop / corrupt)
+MEASUREMENTS = _schedule.MEASUREMENT_SIGNALS  # measurement signals per node (``signal=`` of nan)
+#: Bits a ``drive_fault`` may set (watchdog and e-stop are the drive's own reactions).
+DRIVE_FAULT_BITS: tuple[str, ...] = tuple(
+    f.name.lower()  # type: ignore[union-attr]
+    for f in DriveFault
+    if f not in (DriveFault.WATCHDOG, DriveFault.ESTOP)
+)
+COMMAND_MESSAGES = _schedule.COMMAND_MESSAGES
 
 
 class _ArgError(Exception):

@@ -44,13 +44,13 @@ from ..config import HwConfig
 from ..errors import BusError, ProtocolError
 from ..protocol.codec import Codec, MessageCodec
 from ..protocol.constants import (
-    FAULT_SIGNALS,
     IMU_STATUS_VALID,
     DriveFault,
     DriveState,
     NodeState,
-    heartbeat_message,
+    fault_bits,
 )
+from ..protocol.schedule import CONTROLLER, counter_delta
 from . import faults as _faults
 from .faults import Fault
 from .plant import ImuModel, Plant, PlantSpec, encoder_counts
@@ -63,12 +63,6 @@ _WATCHDOG = int(DriveFault.WATCHDOG)
 _ESTOP = int(DriveFault.ESTOP)
 _POS_HALF = 1 << 23  # Position is a 24-bit signed field: the count wraps like a real encoder
 _POS_MOD = 1 << 24
-_FAULT_BIT = {
-    "overcurrent": DriveFault.OVERCURRENT,
-    "overtemp": DriveFault.OVERTEMP,
-    "encoder": DriveFault.ENCODER,
-    "undervoltage": DriveFault.UNDERVOLTAGE,
-}
 
 
 class DriveNode:
@@ -153,19 +147,21 @@ class SimulatedRobot:
         }
 
         nodes = cfg.can.nodes
-        for name in ("controller", *_faults.SIM_NODES):
+        for name in (CONTROLLER, *_faults.SIM_NODES):
             if name not in nodes:
                 raise ProtocolError(f"{cfg.source}: can.nodes: missing node {name!r}")
-        self.controller_id = nodes["controller"]
+        self.controller_id = nodes[CONTROLLER]
         self.imu_id = nodes["imu"]
         c = self.codec
-        self._m_sync = c["SYNC"]
-        self._m_estop = c["ESTOP"]
-        self._m_angles = c["IMU_ANGLES"]
-        self._m_rates = c["IMU_RATES"]
-        self._m_status = (c["DRIVE_X_STATUS"], c["DRIVE_Y_STATUS"])
-        self._m_cmd = (c["DRIVE_X_CMD"], c["DRIVE_Y_CMD"])
-        self._m_hb = {n: c[heartbeat_message(n)] for n in _faults.SIM_NODES}
+        sched = c.schedule
+        self._m_sync = c[sched.sync]
+        self._m_estop = c[sched.estop]
+        angles, rates, status_x, status_y = sched.answers  # order validated by the schedule
+        self._m_angles = c[angles]
+        self._m_rates = c[rates]
+        self._m_status = (c[status_x], c[status_y])
+        self._m_cmd = (c[sched.commands[0]], c[sched.commands[1]])
+        self._m_hb = {n: c[sched.heartbeats[n]] for n in _faults.SIM_NODES}
         self.drives = (
             DriveNode(0, "drive_x", nodes["drive_x"]),
             DriveNode(1, "drive_y", nodes["drive_y"]),
@@ -413,7 +409,7 @@ class SimulatedRobot:
             mc = self._m_status[d.axis]
             if self._has_faults and self._active[d.name]:
                 pos, vel = self._frozen_values(d.name, (pos, vel))
-                values = (pos, vel, d.state, *_faults_bits(f))
+                values = (pos, vel, d.state, *fault_bits(f))
                 self._emit_faulty(d.name, mc, counter, values, node_id=d.node_id)
             else:
                 self._send(
@@ -424,12 +420,7 @@ class SimulatedRobot:
                         pos,
                         vel,
                         d.state,
-                        f & 1,
-                        (f >> 1) & 1,
-                        (f >> 2) & 1,
-                        (f >> 3) & 1,
-                        (f >> 4) & 1,
-                        (f >> 5) & 1,
+                        *fault_bits(f),
                     ),
                 )
 
@@ -543,7 +534,7 @@ class SimulatedRobot:
                 if t >= f.at_s and i not in self._fault_state:
                     self._fault_state[i] = True
                     d = self.drives[0 if "drive_x" in f.nodes else 1]
-                    d.faults |= int(_FAULT_BIT[f.args["bit"]])
+                    d.faults |= int(DriveFault[f.args["bit"].upper()])
                     self._disable(d)
                 continue
             if not f.active(t):
@@ -589,7 +580,7 @@ class SimulatedRobot:
                         )
                     data = self._fault_state[key]
                 else:
-                    data = mc.encode((counter - lag) & 0xF, sender, *values)
+                    data = mc.encode(counter_delta(counter, lag), sender, *values)
         if data is None:
             data = mc.encode(counter, sender, *values)
         out = self._tx_faults(node, mc, data, cyclic=True)
@@ -697,7 +688,3 @@ def _tx_rank(f: Fault) -> int:
     """Order of the transmit faults on one frame: nan before corrupt (its re-CRC would
     undo a corrupted CRC), latency last (it delays the finished frame)."""
     return _TX_RANK.get(f.kind, 5)
-
-
-def _faults_bits(f: int) -> tuple[int, ...]:
-    return tuple((f >> i) & 1 for i in range(len(FAULT_SIGNALS)))

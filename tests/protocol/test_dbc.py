@@ -10,7 +10,8 @@ import pytest
 
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol import constants
-from ballbot_rt.protocol.codec import Codec, frame_bits
+from ballbot_rt.protocol.codec import Codec
+from ballbot_rt.protocol.schedule import frame_bits
 
 # docs/ARCHITECTURE.md "CAN protocol", transcribed: message → (DLC, {signal: (start, length,
 # signed, scale, unit)}) for the payload signals.
@@ -237,7 +238,10 @@ def test_frame_bits_match_design_budget() -> None:
 
 def test_bus_load_under_budget(hw: HwConfig) -> None:
     codec = Codec.from_config(hw)
-    load = codec.bus_load(hw.control.rate_hz, hw.can.heartbeat_period_s, hw.can.bitrate)
+    bl = codec.schedule.bus_load(
+        codec, hw.control.rate_hz, hw.can.bitrate, len(hw.can.nodes), hw.can.heartbeat_period_s
+    )
+    load = bl["load_percent_worst"] / 100
     # per cycle: SYNC 2, IMU 7+6, status 8+8, commands 5+5 bytes; heartbeats 4×3 bytes at 10 Hz
     per_cycle = sum(frame_bits(n) for n in (2, 7, 6, 8, 8, 5, 5))
     per_hb = 4 * frame_bits(3)

@@ -14,11 +14,21 @@ from hypothesis import strategies as st
 
 from ballbot_rt.config import HwConfig
 from ballbot_rt.errors import PlanError
-from ballbot_rt.runtime.link import CYCLIC_MESSAGES, CycleFrames
+from ballbot_rt.protocol.codec import Codec
+from ballbot_rt.runtime.link import CycleFrames
 from ballbot_rt.runtime.safety import SafetyMonitor, check_plan_matches_model
 from ballbot_rt.runtime.states import State
 
 NODES = ("imu", "drive_x", "drive_y")
+
+
+def _answers() -> tuple[str, ...]:
+    from ballbot_rt.config import load_config
+
+    return Codec.from_config(load_config()).schedule.answers
+
+
+CYCLIC_MESSAGES = _answers()
 
 
 def good_frames() -> CycleFrames:

@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from ballbot_rt.runtime.reasons import Fault, FaultReason
 from ballbot_rt.runtime.states import State, StateMachine
 
 DT = 0.002
@@ -123,8 +124,8 @@ def test_stop_request_before_balancing_ends_at_once_and_from_track_ramps() -> No
 def test_fault_is_terminal_and_first_reason_wins() -> None:
     sm = make()
     k = run_until(sm, State.BALANCE)
-    sm.fault(k, "tilt_limit: first")
-    sm.fault(k + 1, "sensor_timeout: second")
+    sm.fault(k, Fault(FaultReason.TILT_LIMIT, "first"))
+    sm.fault(k + 1, Fault(FaultReason.SENSOR_TIMEOUT, "second"))
     sm.request_stop(k * DT, "SIGINT")
     for j in range(k + 1, k + 100):
         assert step(sm, j) is State.FAULT

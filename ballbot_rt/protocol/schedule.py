@@ -1,0 +1,255 @@
+"""The cycle schedule of the wire protocol, read from the DBC (docs/DESIGN.md §4).
+
+One home for every fact about *which* frames make up a control cycle and *who* sends
+them: the SYNC, the cyclic answers to it and their sender nodes, the controller's
+per-cycle drive commands, the heartbeats, the e-stop, the alive-counter arithmetic and
+the bus-load formula. Everything else (link, check, simulator nodes, safety, session,
+tools) imports it from here.
+
+What the DBC says is derived from the DBC: a message is *per cycle* when its
+``GenMsgCycleTime`` equals the SYNC's, it is an *answer* when a node other than the
+controller sends it, a *heartbeat* when its cycle time is longer. The controller's logic
+needs to know which answer carries the angles, the rates and each drive's status; those
+roles are named once below (:data:`ROLE_NAMES`) and :meth:`Schedule.from_codec` checks
+them against the derived sets, so editing the DBC without the code (or the other way
+round) is a start-up error, not a silently different robot.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from ..errors import ConfigError
+from .constants import COUNTER_MODULO, heartbeat_message
+
+if TYPE_CHECKING:
+    from .codec import Codec
+
+__all__ = [
+    "CONTROLLER",
+    "COUNTER_MASK",
+    "ROLE_NAMES",
+    "Schedule",
+    "counter_delta",
+    "cycle_counter",
+    "frame_bits",
+    "heartbeat_message",
+    "next_counter",
+]
+
+CONTROLLER = "controller"  # node name of the controller in ``can.nodes`` and the DBC (BU_)
+
+MAX_DLC = 8  # classic CAN
+COUNTER_MASK = COUNTER_MODULO - 1  # the 4-bit alive counter wraps by design
+
+#: The messages the controller's logic depends on, by role (checked against the DBC).
+ROLE_NAMES: Mapping[str, str] = {
+    "sync": "SYNC",
+    "estop": "ESTOP",
+    "imu_angles": "IMU_ANGLES",
+    "imu_rates": "IMU_RATES",
+    "drive_x_status": "DRIVE_X_STATUS",
+    "drive_y_status": "DRIVE_Y_STATUS",
+    "drive_x_cmd": "DRIVE_X_CMD",
+    "drive_y_cmd": "DRIVE_Y_CMD",
+}
+
+
+#: What each non-controller node transmits (cyclic answers + heartbeat), by node name;
+#: :meth:`Schedule.from_codec` checks it against the DBC's senders.
+NODE_MESSAGES: Mapping[str, tuple[str, ...]] = {
+    "imu": ("IMU_ANGLES", "IMU_RATES", "HEARTBEAT_IMU"),
+    "drive_x": ("DRIVE_X_STATUS", "HEARTBEAT_DRIVE_X"),
+    "drive_y": ("DRIVE_Y_STATUS", "HEARTBEAT_DRIVE_Y"),
+}
+#: The measurement signals in each node's cyclic answers (checked against the DBC).
+MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
+    "imu": ("Pitch", "Roll", "PitchRate", "RollRate"),
+    "drive_x": ("Position", "Velocity"),
+    "drive_y": ("Position", "Velocity"),
+}
+COMMAND_MESSAGES: tuple[str, str] = (ROLE_NAMES["drive_x_cmd"], ROLE_NAMES["drive_y_cmd"])
+
+
+def cycle_counter(cycle: int) -> int:
+    """The SYNC counter of control cycle ``cycle`` (cycle index mod 16)."""
+    return cycle & COUNTER_MASK
+
+
+def next_counter(counter: int) -> int:
+    """The alive counter after ``counter`` (wraps at 16)."""
+    return (counter + 1) & COUNTER_MASK
+
+
+def counter_delta(newer: int, older: int) -> int:
+    """How many counts ``newer`` is ahead of ``older``, modulo 16 (0..15)."""
+    return (newer - older) & COUNTER_MASK
+
+
+def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
+    """Bits on the wire of a classic CAN data frame, 11-bit id (docs/DESIGN.md §4).
+
+    Nominal 47 + 8·dlc (SOF…EOF plus the 3-bit intermission); worst-case bit stuffing
+    adds ⌊(34 + 8·dlc − 1)/4⌋ (the 34 + 8·dlc bits from SOF to the CRC are stuffed).
+    An 8-byte frame: 111 nominal, 135 worst case.
+    """
+    if not 0 <= dlc <= MAX_DLC:
+        raise ValueError(f"classic CAN DLC is 0..8, got {dlc}")
+    nominal = 47 + 8 * dlc
+    return nominal + (34 + 8 * dlc - 1) // 4 if stuffed else nominal
+
+
+def _node(dbc_node: str) -> str:
+    return dbc_node.lower()
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Which frames one control cycle consists of, and who sends them (from the DBC)."""
+
+    period_ms: int  # GenMsgCycleTime of SYNC: the DBC's nominal control period
+    sync: str
+    estop: str
+    answers: tuple[str, ...]  # cyclic answers to each SYNC, in the DBC's frame-id order
+    answer_nodes: tuple[str, ...]  # the node sending each answer (DBC senders)
+    commands: tuple[str, ...]  # the controller's per-cycle drive commands
+    command_nodes: tuple[str, ...]  # the drive each command is for (DBC receivers)
+    heartbeats: Mapping[str, str]  # node → its heartbeat message
+    senders: Mapping[str, str]  # message → its (single) sender node; ESTOP: any
+    roles: Mapping[str, str]  # ROLE_NAMES, validated
+
+    @classmethod
+    def from_codec(cls, codec: Codec) -> Schedule:
+        """Derive the schedule from the codec's DBC; ConfigError if it breaks the roles."""
+        path = str(codec.dbc_path)
+
+        def bad(detail: str) -> ConfigError:
+            return ConfigError(path, "schedule", detail)
+
+        for role, name in ROLE_NAMES.items():
+            if name not in codec:
+                raise bad(f"no message {name!r} (the {role} of every cycle)")
+        sync = codec[ROLE_NAMES["sync"]]
+        period_ms = sync.cycle_time_ms
+        if not period_ms:
+            raise bad(f"{sync.name} has no GenMsgCycleTime")
+        estop = codec[ROLE_NAMES["estop"]]
+        if estop.send_type != "Event":
+            raise bad(f"{estop.name} must be an event message (GenMsgSendType Event)")
+        senders: dict[str, str] = {}
+        answers: list[Any] = []
+        commands: list[Any] = []
+        heartbeats: dict[str, str] = {}
+        for mc in sorted(codec, key=lambda m: m.frame_id):
+            if mc is estop:
+                continue
+            if len(mc.senders) != 1:
+                raise bad(f"{mc.name} must have exactly one sender, has {list(mc.senders)}")
+            node = _node(mc.senders[0])
+            senders[mc.name] = node
+            if mc.name == heartbeat_message(node):
+                heartbeats[node] = mc.name
+            elif mc is sync:
+                if node != CONTROLLER:
+                    raise bad(f"{mc.name} must be sent by the controller, not {node}")
+            elif mc.cycle_time_ms == period_ms:
+                (commands if node == CONTROLLER else answers).append(mc)
+            else:
+                raise bad(
+                    f"{mc.name}: cycle time {mc.cycle_time_ms} ms is neither the SYNC's "
+                    f"{period_ms} ms nor a heartbeat"
+                )
+        answer_names = tuple(m.name for m in answers)
+        expected = tuple(
+            ROLE_NAMES[r] for r in ("imu_angles", "imu_rates", "drive_x_status", "drive_y_status")
+        )
+        if answer_names != expected:
+            raise bad(f"cyclic answers are {list(answer_names)}, the controller reads {expected}")
+        command_names = tuple(m.name for m in commands)
+        expected_cmd = COMMAND_MESSAGES
+        if command_names != expected_cmd:
+            raise bad(f"per-cycle commands are {list(command_names)}, expected {expected_cmd}")
+        for node, msgs in NODE_MESSAGES.items():
+            derived = tuple(
+                n for n in sorted(senders, key=lambda n: codec[n].frame_id) if senders[n] == node
+            )
+            if derived != msgs:
+                raise bad(f"node {node} sends {list(derived)} in the DBC, expected {list(msgs)}")
+            answer_signals = {s for n in msgs if n in answer_names for s in codec[n].signal_names}
+            missing = set(MEASUREMENT_SIGNALS[node]) - answer_signals
+            if missing:
+                raise bad(f"node {node}'s answers lack the signals {sorted(missing)}")
+        command_nodes = []
+        for m in commands:
+            drives = [_node(r) for r in m.receivers]
+            if len(drives) != 1:
+                raise bad(f"{m.name} must have exactly one receiver, has {list(m.receivers)}")
+            command_nodes.append(drives[0])
+        return cls(
+            period_ms=period_ms,
+            sync=sync.name,
+            estop=estop.name,
+            answers=answer_names,
+            answer_nodes=tuple(senders[n] for n in answer_names),
+            commands=command_names,
+            command_nodes=tuple(command_nodes),
+            heartbeats=heartbeats,
+            senders=senders,
+            roles=dict(ROLE_NAMES),
+        )
+
+    @property
+    def per_cycle(self) -> tuple[str, ...]:
+        """Every frame of one cycle in bus order: SYNC, the answers, the commands."""
+        return (self.sync, *self.answers, *self.commands)
+
+    @property
+    def controller_sends(self) -> tuple[str, ...]:
+        """Ids only the controller may send (another sender on them drives the motors)."""
+        return (self.sync, *self.commands, self.heartbeats[CONTROLLER])
+
+    def node_messages(self, node: str) -> tuple[str, ...]:
+        """The cyclic messages and the heartbeat that ``node`` sends (DBC senders)."""
+        return tuple(n for n, s in self.senders.items() if s == node and n != self.sync)
+
+    def node_answers(self, node: str) -> tuple[str, ...]:
+        """The cyclic answers ``node`` sends to each SYNC."""
+        return tuple(a for a, s in zip(self.answers, self.answer_nodes, strict=True) if s == node)
+
+    def controller_rx_ids(self, codec: Codec, nodes: Mapping[str, int]) -> list[int]:
+        """Every CAN id the controller must receive (kernel filters on socketcan)."""
+        names = [*self.answers, *(self.heartbeats[n] for n in nodes), self.estop]
+        names += [self.sync, *self.commands]  # ours: someone else sending them is a fault
+        return [codec[n].frame_id for n in names]
+
+    def bus_load(
+        self, codec: Codec, rate_hz: float, bitrate: int, n_nodes: int, heartbeat_period_s: float
+    ) -> dict[str, Any]:
+        """Bus load of the cyclic schedule (the one formula; docs/DESIGN.md §4)."""
+        nom = worst = 0
+        frames = []
+        for name in self.per_cycle:
+            mc = codec[name]
+            b_nom, b_worst = frame_bits(mc.dlc, stuffed=False), frame_bits(mc.dlc)
+            nom += b_nom
+            worst += b_worst
+            frames.append({"name": name, "dlc": mc.dlc, "bits": b_nom, "bits_worst": b_worst})
+        hb_per_s = n_nodes / heartbeat_period_s
+        hb_dlc = codec[self.heartbeats[CONTROLLER]].dlc
+        load_nom = (nom * rate_hz + hb_per_s * frame_bits(hb_dlc, stuffed=False)) / bitrate
+        load_worst = (worst * rate_hz + hb_per_s * frame_bits(hb_dlc)) / bitrate
+        return {
+            "rate_hz": rate_hz,
+            "bitrate": bitrate,
+            "frames_per_cycle": len(self.per_cycle),
+            "bits_per_cycle": nom,
+            "bits_per_cycle_worst": worst,
+            "cycle_time_us": nom / bitrate * 1e6,
+            "cycle_time_us_worst": worst / bitrate * 1e6,
+            "heartbeats_per_s": hb_per_s,
+            "load_percent": 100.0 * load_nom,
+            "load_percent_worst": 100.0 * load_worst,
+            "frames": frames,
+        }

@@ -26,6 +26,7 @@ import can
 
 from ballbot_rt.config import HwConfig, load_config
 from ballbot_rt.protocol.codec import Codec
+from ballbot_rt.protocol.schedule import cycle_counter
 from ballbot_rt.sim.nodes import SimulatedRobot
 from ballbot_rt.sim.plant import Plant
 
@@ -100,7 +101,8 @@ def bench_sim(args: argparse.Namespace) -> None:
     # 2 commands in), on a bus whose send/recv cost nothing, then on python-can virtual
     codec = Codec.from_config(cfg)
     nodes = cfg.can.nodes
-    sync, cmd = codec["SYNC"], (codec["DRIVE_X_CMD"], codec["DRIVE_Y_CMD"])
+    sched = codec.schedule
+    sync, cmd = codec[sched.sync], tuple(codec[n] for n in sched.commands)
 
     class NullBus:
         """Hands the robot prepared frames, swallows its answers."""
@@ -125,7 +127,7 @@ def bench_sim(args: argparse.Namespace) -> None:
             q = bus.queue
             poll = robot.poll
             for i in range(n):
-                s, cx, cy = frames[(robot.sync_count + i) % 16]
+                s, cx, cy = frames[cycle_counter(robot.sync_count + i)]
                 q.append(s)
                 poll()
                 q.append(cy)
@@ -204,11 +206,11 @@ def bench_lockstep(args: argparse.Namespace) -> None:
     nodes = cfg.can.nodes
     kt = cfg.limits.torque_per_amp_nm
     cpr = cfg.drive.encoder_counts_per_rev
-    sync, cmd_x, cmd_y = codec["SYNC"], codec["DRIVE_X_CMD"], codec["DRIVE_Y_CMD"]
-    angles, rates = codec["IMU_ANGLES"], codec["IMU_RATES"]
-    status = {codec["DRIVE_X_STATUS"].frame_id: 0, codec["DRIVE_Y_STATUS"].frame_id: 1}
-    status_dec = {codec["DRIVE_X_STATUS"].frame_id: codec["DRIVE_X_STATUS"].decode}
-    status_dec[codec["DRIVE_Y_STATUS"].frame_id] = codec["DRIVE_Y_STATUS"].decode
+    sched = codec.schedule
+    sync, cmd_x, cmd_y = (codec[n] for n in (sched.sync, *sched.commands))
+    angles, rates, status_x, status_y = (codec[n] for n in sched.answers)
+    status = {status_x.frame_id: 0, status_y.frame_id: 1}
+    status_dec = {status_x.frame_id: status_x.decode, status_y.frame_id: status_y.decode}
     ang_id, rate_id = angles.frame_id, rates.frame_id
     deg = math.pi / 180.0
     ctl_id = nodes["controller"]

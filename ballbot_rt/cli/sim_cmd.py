@@ -171,7 +171,7 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
     faults = [parse_fault(text, cfg) for text in args.fault]
     codec = Codec.from_config(cfg)
     check_fault_targets((*faults_from_config(cfg), *faults), codec)  # all before the bus
-    wanted = [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD")]
+    wanted = codec.schedule.simulator_rx_ids(codec)
     bus = open_bus(
         cfg.can, interface=args.interface, channel=args.channel, can_filters=id_filters(wanted)
     )

@@ -224,6 +224,10 @@ class Schedule:
         names += [self.sync, *self.commands]  # ours: someone else sending them is a fault
         return [codec[n].frame_id for n in names]
 
+    def simulator_rx_ids(self, codec: Codec) -> list[int]:
+        """Every CAN id the simulated nodes must receive: e-stop, SYNC, the commands."""
+        return [codec[n].frame_id for n in (self.estop, self.sync, *self.commands)]
+
     def bus_load(
         self, codec: Codec, rate_hz: float, bitrate: int, n_nodes: int, heartbeat_period_s: float
     ) -> dict[str, Any]:

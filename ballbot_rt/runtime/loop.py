@@ -336,6 +336,8 @@ class ControlLoop:
                         link.collect(deadline_ns + sensor_ns, now_ns)
                 except can.CanError as exc:
                     sm.fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
+                    link.send_estop(int(FaultReason.BUS_ERROR.estop))
+                    estop_repeat = 1
                 t_in = 0 if lockstep else now_ns()
 
                 # --- measurements ---------------------------------------------------------

@@ -61,8 +61,6 @@ _DEG = 180.0 / math.pi
 _TIME_EPS_S = 1e-9  # comparisons of times that are sums of periods
 _WATCHDOG = int(DriveFault.WATCHDOG)
 _ESTOP = int(DriveFault.ESTOP)
-_POS_HALF = 1 << 23  # Position is a 24-bit signed field: the count wraps like a real encoder
-_POS_MOD = 1 << 24
 
 
 class DriveNode:
@@ -166,6 +164,11 @@ class SimulatedRobot:
             DriveNode(0, "drive_x", nodes["drive_x"]),
             DriveNode(1, "drive_y", nodes["drive_y"]),
         )
+        # The encoder count wraps like a real one, at the Position field's width (DBC).
+        pos_name = _faults.MEASUREMENTS["drive_x"][0]
+        pos_bits = next(s.length_bits for s in self._m_status[0].signals if s.name == pos_name)
+        self._pos_half = 1 << (pos_bits - 1)
+        self._pos_mod = 1 << pos_bits
         self._cmd_axis = {self._m_cmd[0].frame_id: 0, self._m_cmd[1].frame_id: 1}
         self._sync_id = self._m_sync.frame_id
         self._estop_id = self._m_estop.frame_id
@@ -398,12 +401,13 @@ class SimulatedRobot:
             self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, IMU_STATUS_VALID))
             self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll))
         else:
-            self._send(self._m_angles, self._m_angles.encode(counter, imu_id, pitch, roll, 1))
+            self._send(self._m_angles, self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID))
             self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
         cpr = self._cpr
+        pos_half, pos_mod = self._pos_half, self._pos_mod
         for d in self.drives:
             pl = self.plant.planes[d.axis]
-            pos = (encoder_counts(pl.theta, cpr) + _POS_HALF) % _POS_MOD - _POS_HALF
+            pos = (encoder_counts(pl.theta, cpr) + pos_half) % pos_mod - pos_half
             vel = pl.dtheta
             f = d.faults
             mc = self._m_status[d.axis]

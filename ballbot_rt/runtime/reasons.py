@@ -12,7 +12,7 @@ import enum
 
 from ..protocol.constants import EstopReason
 
-__all__ = ["Fault", "FaultReason"]
+__all__ = ["Fault", "FaultReason", "markdown_table"]
 
 
 class FaultReason(enum.Enum):
@@ -28,8 +28,11 @@ class FaultReason(enum.Enum):
         obj.description = description
         return obj
 
-    TILT_LIMIT = (EstopReason.TILT_LIMIT, "|φ| > `tilt_limit_deg` while balancing")
-    TILT_RATE_LIMIT = (EstopReason.TILT_RATE_LIMIT, "|φ̇| > `tilt_rate_limit_dps` while balancing")
+    TILT_LIMIT = (EstopReason.TILT_LIMIT, "tilt φ beyond ±`tilt_limit_deg` while balancing")
+    TILT_RATE_LIMIT = (
+        EstopReason.TILT_RATE_LIMIT,
+        "tilt rate φ̇ beyond ±`tilt_rate_limit_dps` while balancing",
+    )
     SENSOR_TIMEOUT = (
         EstopReason.SENSOR_TIMEOUT,
         "a cyclic frame not received valid for `sensor_timeout_cycles`",
@@ -70,7 +73,7 @@ class FaultReason(enum.Enum):
     )
     TRACKING_ERROR = (
         EstopReason.TRACKING_ERROR,
-        "|pos − pos_ref| > `max_tracking_error_m` in TRACK/HOLD",
+        "distance pos − pos_ref beyond `max_tracking_error_m` in TRACK/HOLD",
     )
     ARM_TIMEOUT = (
         EstopReason.ARM_TIMEOUT,
@@ -86,6 +89,15 @@ class FaultReason(enum.Enum):
     def key(self) -> str:
         """The stable lower-case name that starts the FAULT text (``tilt_limit``)."""
         return self.name.lower()
+
+
+def markdown_table() -> str:
+    """The README's safety table: one row per reason (name, ESTOP code, meaning)."""
+    rows = ["| FAULT reason | ESTOP `Reason` on the wire | when |", "|---|---|---|"]
+    for r in FaultReason:
+        assert "|" not in r.description, r  # it would split the markdown row
+        rows.append(f"| `{r.key}` | {r.estop.name} ({int(r.estop)}) | {r.description} |")
+    return "\n".join(rows)
 
 
 class Fault(str):

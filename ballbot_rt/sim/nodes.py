@@ -401,7 +401,10 @@ class SimulatedRobot:
             self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, IMU_STATUS_VALID))
             self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll))
         else:
-            self._send(self._m_angles, self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID))
+            self._send(
+                self._m_angles,
+                self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID),
+            )
             self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod

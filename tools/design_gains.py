@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Design the balancing + tracking gains and report the discrete closed loop.
 
-Designs the cascade gains with ``ballbot_rt.control.design.design_lqr`` (discrete LQR at
+Designs the cascade gains with ``ballbot_rt.gains.design.design_lqr`` (discrete LQR at
 the configured rate on the delay- and current-lag-augmented plant, integral action on the
 ball angle, restricted to the PID structure and optimised over the nominal and the ±20 %
 mass/inertia plants), then prints for the designed *and* the committed YAML gains, at
@@ -9,7 +9,7 @@ mass/inertia plants), then prints for the designed *and* the committed YAML gain
 equivalent, closed-loop eigenvalues, gain margins (lower and upper), phase, delay and disk
 margins, and the worst spectral radius under ±20 % mass/inertia mismatch.
 
-``--check`` adds the nonlinear checks of ``control/verify.py`` for the committed gains
+``--check`` adds the nonlinear checks of ``gains/verify.py`` for the committed gains
 (2° initial tilt, 60 s of balancing with IMU noise, the paper's 1 m sech plan with Coulomb
 friction, nominal and mismatched). ``--write YAML`` puts the designed kp/ki/kd into the
 ``control.balance`` / ``control.tracking`` blocks of that file (comments kept; validated,
@@ -33,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ballbot_rt.cli.common import ArgumentParser, run_main
 from ballbot_rt.config import HwConfig, PidGains, load_config
-from ballbot_rt.control import design, verify
 from ballbot_rt.control.laws import ControlParams
 from ballbot_rt.errors import ConfigError
 from ballbot_rt.fileio import atomic_path
+from ballbot_rt.gains import design, verify
 
 RATES_HZ = (500.0, 1000.0)
 GAIN_KEYS = ("kp", "ki", "kd")

@@ -201,11 +201,11 @@ def cmd_balance(args: argparse.Namespace) -> int:
 
 
 def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
+    from ..app.session import SessionOptions, run_session, split_faults
     from ..planner.planfile import load_plan
     from ..runtime import rtsetup
     from ..runtime.loop import RunSpec
     from ..runtime.safety import check_plan_matches_model
-    from ..runtime.session import SessionOptions, run_session, split_faults
 
     cfg = load_config(args.hw)
     # --lockstep without --sim: the simulator is another process (``ballbot-rt sim
@@ -304,7 +304,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from ..runtime.check import check_bus, format_check
+    from ..app.check import check_bus, format_check
 
     cfg = load_config(args.hw)
     if args.sim and (args.interface or args.channel):
@@ -328,7 +328,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ..runtime.report import load_run, plot_run
+    from ..app.report import load_run, plot_run
 
     run = load_run(args.run_dir)
     if args.plot:

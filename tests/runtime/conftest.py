@@ -8,10 +8,10 @@ from typing import Any
 
 import pytest
 
+from ballbot_rt.app.session import SessionOptions, SessionResult, run_session
 from ballbot_rt.config import HwConfig
 from ballbot_rt.planner.planfile import Plan, load_plan
 from ballbot_rt.runtime.loop import RunSpec
-from ballbot_rt.runtime.session import SessionOptions, SessionResult, run_session
 
 REPO = Path(__file__).resolve().parents[2]
 PLANS = REPO / "plans"

@@ -387,8 +387,8 @@ def test_foreign_command_sender_is_detected_over_vcan(
 ) -> None:
     """The controller's session (its kernel filters, link, safety) on vcan0 against a
     simulator on its own socket that also puts drive commands from node 9 on the bus."""
+    from ballbot_rt.app.session import SessionOptions, run_session
     from ballbot_rt.runtime.loop import RunSpec
-    from ballbot_rt.runtime.session import SessionOptions, run_session
     from ballbot_rt.sim.nodes import SimulatedRobot
 
     spoof_at_s = 0.2

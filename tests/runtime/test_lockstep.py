@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ballbot_rt.app.session import SessionResult
 from ballbot_rt.config import HwConfig
 from ballbot_rt.planner.planfile import Plan
-from ballbot_rt.runtime.session import SessionResult
 from ballbot_rt.runtime.states import State
 from ballbot_rt.runtime.telemetry import load_telemetry
 
@@ -125,9 +125,9 @@ def test_lockstep_with_the_simulator_on_another_thread_is_identical(
     same frames in the same order, so the telemetry equals the in-process lockstep run's."""
     import threading
 
+    from ballbot_rt.app.session import SessionOptions, run_session
     from ballbot_rt.protocol.bus import open_bus
     from ballbot_rt.runtime.loop import RunSpec
-    from ballbot_rt.runtime.session import SessionOptions, run_session
     from ballbot_rt.sim.nodes import SimulatedRobot
 
     inproc = session(hw, tmp_path / "a", balance_duration_s=1.0)

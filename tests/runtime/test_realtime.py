@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ballbot_rt.app.session import SessionOptions, run_session
 from ballbot_rt.config import HwConfig, config_to_dict
 from ballbot_rt.planner.planfile import Plan
 from ballbot_rt.runtime.loop import RunSpec
 from ballbot_rt.runtime.rtsetup import RtOptions
-from ballbot_rt.runtime.session import SessionOptions, run_session
 from ballbot_rt.runtime.states import State
 from ballbot_rt.runtime.telemetry import load_telemetry
 

@@ -1,4 +1,4 @@
-"""Nonlinear closed-loop checks of the committed gains (control/verify.py harness).
+"""Nonlinear closed-loop checks of the committed gains (gains/verify.py harness).
 
 Planar nonlinear model (Eq. 1, model.accelerations), RK4, zero-order-hold current applied
 one cycle late, the drive's current lag, Coulomb friction smoothed as D_c tanh(θ̇/ε) with
@@ -15,8 +15,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from ballbot_rt.config import HwConfig, PidGains
-from ballbot_rt.control import verify
 from ballbot_rt.control.laws import ControlParams
+from ballbot_rt.gains import verify
 from ballbot_rt.model import (
     accelerations,
     ball_acceleration,

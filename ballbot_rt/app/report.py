@@ -17,8 +17,8 @@ import numpy as np
 
 from ..errors import UsageError
 from ..fileio import atomic_path
-from .states import State
-from .telemetry import load_telemetry
+from ..runtime.states import State
+from ..runtime.telemetry import load_telemetry
 
 
 @dataclass

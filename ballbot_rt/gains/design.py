@@ -86,8 +86,8 @@ import scipy.linalg as sla
 import scipy.optimize as sopt
 
 from ..config import PidGains
+from ..control.laws import ControlParams
 from ..model import ModelParams, linearize
-from .laws import ControlParams
 
 # State order of the physical plant (model.linearize) and of the controller's input y.
 STATE_NAMES = ("theta", "phi", "dtheta", "dphi")

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from ..control.laws import ControlParams, PlaneController
 from ..model import ModelParams, accelerations, ball_acceleration, feedforward_torque
-from .laws import ControlParams, PlaneController
 
 # Paper §V, 1 m experiment (DESIGN.md §2): amplitudes in degrees, t_f in seconds.
 PAPER_PHI_A1_DEG = 0.4062

@@ -19,8 +19,8 @@ import pytest
 from scipy.signal import cont2discrete
 
 from ballbot_rt.config import HwConfig, PidGains
-from ballbot_rt.control import design
 from ballbot_rt.control.laws import ControlParams, PlaneController
+from ballbot_rt.gains import design
 from ballbot_rt.model import linearize
 
 RATES_HZ = (500.0, 1000.0)

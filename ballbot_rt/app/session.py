@@ -41,13 +41,13 @@ from ..config import HwConfig, config_to_dict
 from ..errors import UsageError
 from ..protocol.bus import id_filters, open_bus
 from ..protocol.codec import Codec
-from . import rtsetup
-from .link import ControllerLink
-from .loop import ControlLoop, MonotonicClock, RunResult, RunSpec, SimulatedClock, Stall
-from .reasons import Fault, FaultReason
-from .safety import check_plan_matches_model
-from .states import State
-from .telemetry import (
+from ..runtime import rtsetup
+from ..runtime.link import ControllerLink
+from ..runtime.loop import ControlLoop, MonotonicClock, RunResult, RunSpec, SimulatedClock, Stall
+from ..runtime.reasons import Fault, FaultReason
+from ..runtime.safety import check_plan_matches_model
+from ..runtime.states import State
+from ..runtime.telemetry import (
     SUMMARY_SCHEMA,
     TELEMETRY_SCHEMA,
     CanLogger,

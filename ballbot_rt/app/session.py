@@ -33,7 +33,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -71,6 +71,9 @@ SIM_SENSOR_DEADLINE_FRACTION = 0.8
 #: simulated drives' own watchdog (drive.watchdog_s, 50 ms) still stops the robot.
 SIM_STALL_TOLERANCE_S = 0.04
 
+if TYPE_CHECKING:
+    from ..sim.faults import Fault as SimFault
+
 _channel_numbers = itertools.count(1)
 
 
@@ -79,9 +82,9 @@ class SessionOptions:
     cfg: HwConfig
     spec: RunSpec
     mode: str = "run"  # "run" (plan) or "balance"
-    plan_path: str | None = None
+    plan_path: str | None = None  # default: the plan's own source file
     sim: bool = False
-    sim_faults: Sequence[str] = ()
+    sim_faults: Sequence[SimFault | str] = ()  # parsed faults (split_faults) or their text
     seed: int | None = None
     interface: str | None = None
     channel: str | None = None
@@ -131,10 +134,12 @@ def parse_stall(text: str) -> Stall:
 
 def split_faults(
     texts: Sequence[str], cfg: HwConfig, *, sim: bool
-) -> tuple[tuple[Stall, ...], tuple[str, ...]]:
-    """Controller-side stalls vs simulator faults; all validated before anything starts."""
+) -> tuple[tuple[Stall, ...], tuple[SimFault, ...]]:
+    """Controller-side stalls vs simulator faults, each parsed once, before anything starts."""
+    from ..sim.faults import parse_fault
+
     stalls: list[Stall] = []
-    sim_faults: list[str] = []
+    sim_faults: list[SimFault] = []
     for text in texts:
         kind = text.strip().split("@", 1)[0].split(":", 1)[0].strip().lower()
         if kind == "stall":
@@ -145,10 +150,7 @@ def split_faults(
                 f"--fault {text!r}: {kind} is injected by the simulator; add --sim "
                 "(only 'stall' works on a real bus)"
             )
-        from ..sim.faults import parse_fault
-
-        parse_fault(text, cfg)  # UsageError with the details on a bad spec
-        sim_faults.append(text)
+        sim_faults.append(parse_fault(text, cfg))  # UsageError with the details on a bad spec
     return tuple(stalls), tuple(sim_faults)
 
 
@@ -214,6 +216,8 @@ class _StatusLine(threading.Thread):
 def run_session(opts: SessionOptions) -> SessionResult:
     cfg = opts.cfg
     spec = opts.spec
+    if spec.plan is not None and opts.plan_path is None and spec.plan.source:
+        opts = dataclasses.replace(opts, plan_path=spec.plan.source)
     if spec.plan is not None:  # a plan is only valid for the model and rate it was made for
         check_plan_matches_model(spec.plan.meta, cfg, opts.plan_path or "plan")
     if opts.sim and not spec.lockstep and opts.clock is None:
@@ -424,7 +428,7 @@ def build_summary(
         "lockstep": spec.lockstep,
         "channel": channel or cfg.can.channel,
         "interface": "virtual" if opts.sim else (opts.interface or cfg.can.interface),
-        "sim_faults": list(opts.sim_faults),
+        "sim_faults": [f if isinstance(f, str) else f.origin for f in opts.sim_faults],
         "stalls": [vars(s) for s in spec.stalls],
         "seed": opts.seed if opts.seed is not None else cfg.sim.seed,
         "end": result.end_reason,

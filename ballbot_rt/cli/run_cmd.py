@@ -205,7 +205,6 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
     from ..planner.planfile import load_plan
     from ..runtime import rtsetup
     from ..runtime.loop import RunSpec
-    from ..runtime.safety import check_plan_matches_model
 
     cfg = load_config(args.hw)
     # --lockstep without --sim: the simulator is another process (``ballbot-rt sim
@@ -215,8 +214,8 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
     stalls, sim_faults = split_faults(args.fault, cfg, sim=args.sim)
     plan = None
     if mode == "run":
+        # (fits this robot's model: checked once, by the session, before anything starts)
         plan = load_plan(args.plan, rate_hz=cfg.control.rate_hz, limits=cfg.limits)
-        check_plan_matches_model(plan.meta, cfg, args.plan)
         spec = RunSpec(
             plan=plan,
             settle_s=args.settle,
@@ -249,7 +248,6 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
         cfg=cfg,
         spec=spec,
         mode=mode,
-        plan_path=args.plan if mode == "run" else None,
         sim=args.sim,
         sim_faults=sim_faults,
         seed=args.seed,

@@ -53,6 +53,7 @@ class Plan:
     vel: np.ndarray
     tau_ff: np.ndarray
     meta: dict[str, Any]
+    source: str = ""  # the file it was loaded from ("" for a plan made in memory)
 
     def __post_init__(self) -> None:
         for name in ("t", *COLUMNS):
@@ -136,7 +137,7 @@ def load_plan(
     for name, arr in arrays.items():
         if arr.dtype != np.float64:
             raise PlanError(f"{src}: field '{name}': expected float64, got {arr.dtype}")
-    plan = Plan(meta=meta, **arrays)
+    plan = Plan(meta=meta, source=str(path), **arrays)
     validate_plan(plan, src, rate_hz=rate_hz, limits=limits)
     return plan
 

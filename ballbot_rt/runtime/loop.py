@@ -45,7 +45,7 @@ from ..config import HwConfig
 from ..control.laws import BallbotController, ControlParams
 from ..planner.planfile import Plan
 from ..protocol.constants import NodeState
-from .link import ControllerLink
+from .link import ControllerLink, CycleFrames
 from .reasons import Fault, FaultReason
 from .safety import SafetyMonitor
 from .states import State, StateMachine
@@ -156,15 +156,42 @@ class RunResult:
     extras: dict[str, object] = field(default_factory=dict)
 
 
-def telemetry_for(spec: RunSpec, cfg: HwConfig) -> Telemetry:
-    return Telemetry(spec.capacity(cfg))
-
-
 # --- the loop ------------------------------------------------------------------------------
 
 
+class _Reference:
+    """The per-plane references of this cycle (φ_p, φ̇_p, θ_p, θ̇_p, τ_ff), held between
+    cycles; θ_p includes the ball-angle offset taken when TRACK began."""
+
+    __slots__ = (
+        "dphi_x",
+        "dphi_y",
+        "dth_x",
+        "dth_y",
+        "phi_x",
+        "phi_y",
+        "tau_x",
+        "tau_y",
+        "th0_x",
+        "th0_y",
+        "th_x",
+        "th_y",
+    )
+
+    def __init__(self) -> None:
+        self.phi_x = self.phi_y = self.dphi_x = self.dphi_y = 0.0
+        self.th_x = self.th_y = self.dth_x = self.dth_y = 0.0
+        self.tau_x = self.tau_y = 0.0
+        self.th0_x = self.th0_y = 0.0  # θ at TRACK start (the plan is relative to it)
+
+
 class ControlLoop:
-    """One run of the controller on ``link`` (see the module docstring)."""
+    """One run of the controller on ``link`` (see the module docstring).
+
+    :meth:`run` is the cycle: wake → read (SYNC, frames) → reference → safety → state →
+    control → write (commands) → record. Everything that happens only at a transition
+    (entering BALANCE, TRACK, HOLD or FAULT, the end of the run) is in its own method.
+    """
 
     def __init__(
         self,
@@ -201,106 +228,57 @@ class ControlLoop:
         self.ctrl = BallbotController(self.params)
         self.stop_request: str | None = None  # set from a signal handler: "SIGINT", …
         self.cycle = 0
+        self.wall_s = math.nan
+        self._rate_hz = cfg.control.rate_hz
+        self._r_ball_m = cfg.model.r_ball_m
+        self._hb_every = max(1, round(cfg.can.heartbeat_period_s * cfg.control.rate_hz))
+        self.ref = _Reference()
+        self._origin_x = self._origin_y = 0.0  # floor position of the first valid frames
+        self._have_origin = False
+        self._t_track = 0.0
+        self._final_err = math.nan
+        self._estop_repeat = False
+        self._linger = -1  # cycles left after the state machine is done (−1: not done yet)
         # Plan rows as lists of floats: indexing them on the hot path yields plain floats.
         if plan is not None:
             self._plan_rows = len(plan.t)
-            self._p = {
+            rows = {
                 name: (getattr(plan, name)[:, 0].tolist(), getattr(plan, name)[:, 1].tolist())
                 for name in ("phi", "dphi", "theta", "dtheta", "tau_ff")
             }
         else:
             self._plan_rows = 0
-            self._p = {}
+            rows = {n: ([], []) for n in ("phi", "dphi", "theta", "dtheta", "tau_ff")}
+        (self._p_phi_x, self._p_phi_y) = rows["phi"]
+        (self._p_dphi_x, self._p_dphi_y) = rows["dphi"]
+        (self._p_th_x, self._p_th_y) = rows["theta"]
+        (self._p_dth_x, self._p_dth_y) = rows["dtheta"]
+        (self._p_tau_x, self._p_tau_y) = rows["tau_ff"]
+        self._bind_columns(telemetry)
 
     def request_stop(self, why: str) -> None:
         """Ask for a controlled STOP (safe from a signal handler: one attribute store)."""
         self.stop_request = why
 
-    # The loop is one long function on purpose: locals are the fastest names in CPython.
+    # --- the cycle ------------------------------------------------------------------------
+
     def run(self) -> RunResult:
-        cfg = self.cfg
+        """Run to the end (done, FAULT); the drives are commanded safe on any exception."""
         spec = self.spec
         link = self.link
         sm = self.sm
-        safety = self.safety
-        ctrl_x = self.ctrl.x
-        ctrl_y = self.ctrl.y
-        tel = self.telemetry
-        v = tel.views
-        col_t, col_state, col_enable, col_valid = v["t"], v["state"], v["enable"], v["valid_mask"]
-        col_late_ns, col_collect_ns, col_compute_ns = (
-            v["lateness_ns"],
-            v["collect_ns"],
-            v["compute_ns"],
-        )
-        col_skipped, col_flate, col_fmiss, col_crc = (
-            v["skipped_periods"],
-            v["frames_late"],
-            v["frames_missing"],
-            v["crc_errors"],
-        )
-        phi_x_c, phi_y_c, dphi_x_c, dphi_y_c = v["phi_x"], v["phi_y"], v["dphi_x"], v["dphi_y"]
-        th_x_c, th_y_c, dth_x_c, dth_y_c = v["theta_x"], v["theta_y"], v["dtheta_x"], v["dtheta_y"]
-        pos_x_c, pos_y_c = v["pos_x"], v["pos_y"]
-        phir_x_c, phir_y_c, phic_x_c, phic_y_c = (
-            v["phi_ref_x"],
-            v["phi_ref_y"],
-            v["phi_c_x"],
-            v["phi_c_y"],
-        )
-        thr_x_c, thr_y_c, posr_x_c, posr_y_c = (
-            v["theta_ref_x"],
-            v["theta_ref_y"],
-            v["pos_ref_x"],
-            v["pos_ref_y"],
-        )
-        cur_x_c, cur_y_c, ds_x_c, ds_y_c = (
-            v["current_cmd_x"],
-            v["current_cmd_y"],
-            v["drive_state_x"],
-            v["drive_state_y"],
-        )
-        capacity = tel.capacity
-
-        rate_hz = cfg.control.rate_hz
-        period_s = 1.0 / rate_hz
-        period_ns = round(1e9 / rate_hz)
-        sensor_ns = int(cfg.safety.sensor_deadline_fraction * period_ns)
-        r_ball = cfg.model.r_ball_m
-        hb_every = max(1, round(cfg.can.heartbeat_period_s * rate_hz))
         lockstep = spec.lockstep
-        poll = self.poll
-        lockstep_wait_ns = int(spec.lockstep_timeout_s * 1e9)
         clock = self.clock
         now_ns = clock.now_ns
-        stalls = spec.stalls
-
-        n_rows = self._plan_rows
-        p = self._p
-        if n_rows:
-            p_phi_x, p_phi_y = p["phi"]
-            p_dphi_x, p_dphi_y = p["dphi"]
-            p_th_x, p_th_y = p["theta"]
-            p_dth_x, p_dth_y = p["dtheta"]
-            p_tau_x, p_tau_y = p["tau_ff"]
+        period_s = 1.0 / self._rate_hz
+        period_ns = round(1e9 / self._rate_hz)
+        sensor_ns = int(self.cfg.safety.sensor_deadline_fraction * period_ns)
+        capacity = self.telemetry.capacity
+        col_skipped = self._col_skipped
         f = link.frames
-        heard = f.heard
-
-        # References (held between cycles).
-        phi_p_x = phi_p_y = dphi_p_x = dphi_p_y = 0.0
-        th_p_x = th_p_y = dth_p_x = dth_p_y = 0.0
-        tau_x = tau_y = 0.0
-        th0_x = th0_y = 0.0  # θ at TRACK start (plan is relative to it)
-        origin_x = origin_y = 0.0
-        have_origin = False
-        t_track = 0.0
-        final_err = math.nan
         overrun = False
         overruns = 0
         skipped_total = 0
-        estop_repeat = 0
-        linger = -1
-        result_end = ""
 
         wall0 = time.perf_counter()
         t0_ns = now_ns() if not lockstep else 0
@@ -308,10 +286,10 @@ class ControlLoop:
         k = 0
         try:
             while True:
-                # --- wake up at the deadline ----------------------------------------------
+                # --- wake up at the deadline (lockstep: simulated time) -------------------
                 if lockstep:
                     t = k * period_s
-                    lateness = 0
+                    now = lateness = 0
                 else:
                     now = now_ns()
                     if now < deadline_ns:
@@ -319,203 +297,69 @@ class ControlLoop:
                         now = now_ns()
                     lateness = now - deadline_ns
                     t = (deadline_ns - t0_ns) * 1e-9
-                stop = self.stop_request
-                if stop is not None:
-                    sm.request_stop(t, stop)
+                if self.stop_request is not None:
+                    sm.request_stop(t, self.stop_request)
 
-                # --- SYNC and the cycle's frames ------------------------------------------
-                link.begin_cycle(k, t)
-                link.send_sync()
-                try:
-                    if poll is not None:
-                        poll()
-                        link.drain()
-                    elif lockstep:
-                        link.collect(now_ns() + lockstep_wait_ns, now_ns)
-                    else:
-                        link.collect(deadline_ns + sensor_ns, now_ns)
-                except can.CanError as exc:
-                    sm.fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
-                    link.send_estop(int(FaultReason.BUS_ERROR.estop))
-                    estop_repeat = 1
+                # --- read: SYNC and the cycle's frames -------------------------------------
+                self._read(k, t, deadline_ns + sensor_ns)
                 t_in = 0 if lockstep else now_ns()
 
-                # --- measurements ---------------------------------------------------------
-                phi_x = f.phi_x
-                phi_y = f.phi_y
-                theta_x = f.theta_x
-                theta_y = f.theta_y
-                if not have_origin and f.fresh_mask == 0b1111:
-                    origin_x = r_ball * (theta_x + phi_x)
-                    origin_y = r_ball * (theta_y + phi_y)
-                    have_origin = True
-                pos_x = r_ball * (theta_x + phi_x) - origin_x
-                pos_y = r_ball * (theta_y + phi_y) - origin_y
-                state = sm.state
-                if state is State.TRACK:
-                    i = int((t - t_track) * rate_hz + 0.5)
-                    if i >= n_rows:
-                        i = n_rows - 1
-                    phi_p_x = p_phi_x[i]
-                    phi_p_y = p_phi_y[i]
-                    dphi_p_x = p_dphi_x[i]
-                    dphi_p_y = p_dphi_y[i]
-                    th_p_x = th0_x + p_th_x[i]
-                    th_p_y = th0_y + p_th_y[i]
-                    dth_p_x = p_dth_x[i]
-                    dth_p_y = p_dth_y[i]
-                    tau_x = p_tau_x[i]
-                    tau_y = p_tau_y[i]
-                pos_ref_x = r_ball * (th_p_x + phi_p_x) - origin_x
-                pos_ref_y = r_ball * (th_p_y + phi_p_y) - origin_y
+                # --- measurements and the reference -----------------------------------------
+                r_ball = self._r_ball_m
+                if not self._have_origin and f.fresh_mask == 0b1111:
+                    self._set_origin(f)
+                pos_x = r_ball * (f.theta_x + f.phi_x) - self._origin_x
+                pos_y = r_ball * (f.theta_y + f.phi_y) - self._origin_y
+                if sm.state is State.TRACK:
+                    i = int((t - self._t_track) * self._rate_hz + 0.5)
+                    self._plan_row(i if i < self._plan_rows else self._plan_rows - 1)
+                ref = self.ref
+                pos_ref_x = r_ball * (ref.th_x + ref.phi_x) - self._origin_x
+                pos_ref_y = r_ball * (ref.th_y + ref.phi_y) - self._origin_y
                 track_err = math.hypot(pos_x - pos_ref_x, pos_y - pos_ref_y)
 
-                # --- safety ---------------------------------------------------------------
-                if state is not State.FAULT and linger < 0:
-                    reason = safety.check(t, state, f, overrun=overrun, tracking_error_m=track_err)
-                    if reason is None and f.tx_errors >= 2:
-                        reason = Fault(
+                # --- safety, then the state machine ----------------------------------------
+                if sm.state is not State.FAULT and self._linger < 0:
+                    fault = self.safety.check(
+                        t, sm.state, f, overrun=overrun, tracking_error_m=track_err
+                    )
+                    if fault is None and f.tx_errors >= 2:
+                        fault = Fault(
                             FaultReason.BUS_ERROR, f"{f.tx_errors} frames could not be sent"
                         )
-                    if reason is not None:
-                        sm.fault(k, reason)
-                        link.send_estop(int(reason.reason.estop))
-                        estop_repeat = 1
+                    if fault is not None:
+                        self._fault(k, fault)
+                if sm.state is not State.FAULT and self._linger < 0:
+                    self._step_state(t, k, f, track_err)
 
-                # --- state machine --------------------------------------------------------
-                if sm.state is not State.FAULT and linger < 0:
-                    prev = sm.state
-                    ready = f.fresh_mask == 0b1111 and f.imu_valid and all(heard)
-                    tilt = abs(phi_x) if abs(phi_x) > abs(phi_y) else abs(phi_y)
-                    sm.update(
-                        t, k, nodes_ready=ready, tilt_abs_max_rad=tilt, plan_time_s=t - t_track
-                    )
-                    new = sm.state
-                    if new is State.FAULT:  # arming timed out
-                        link.send_estop(int(sm.fault_reason.reason.estop))
-                        estop_repeat = 1
-                    elif new is not prev:
-                        if new is State.BALANCE:
-                            # Station keeping where the robot stands; controller from rest.
-                            self.ctrl.reset(0.0, 0.0)
-                            th_p_x, th_p_y = theta_x, theta_y
-                            phi_p_x = phi_p_y = dphi_p_x = dphi_p_y = 0.0
-                            dth_p_x = dth_p_y = tau_x = tau_y = 0.0
-                        elif new is State.TRACK:
-                            # The plan starts here, relative to the current position.
-                            th0_x, th0_y = theta_x, theta_y
-                            t_track = t
-                            phi_p_x, phi_p_y = p_phi_x[0], p_phi_y[0]
-                            dphi_p_x, dphi_p_y = p_dphi_x[0], p_dphi_y[0]
-                            th_p_x, th_p_y = th0_x + p_th_x[0], th0_y + p_th_y[0]
-                            dth_p_x, dth_p_y = p_dth_x[0], p_dth_y[0]
-                            tau_x, tau_y = p_tau_x[0], p_tau_y[0]
-                        elif new is State.HOLD:
-                            last = n_rows - 1
-                            phi_p_x, phi_p_y = p_phi_x[last], p_phi_y[last]
-                            th_p_x, th_p_y = th0_x + p_th_x[last], th0_y + p_th_y[last]
-                            dphi_p_x = dphi_p_y = dth_p_x = dth_p_y = 0.0
-                            tau_x, tau_y = p_tau_x[last], p_tau_y[last]
-                        elif new is State.STOP and prev is State.HOLD:
-                            final_err = track_err
-                    if new is State.HOLD:
-                        final_err = track_err  # the last HOLD cycle's error is the final one
-
-                # --- control and commands -------------------------------------------------
-                state = sm.state
-                if (
-                    state is State.BALANCE
-                    or state is State.TRACK
-                    or state is State.HOLD
-                    or (state is State.STOP and not sm.done)
-                ):
-                    cx = ctrl_x.update(
-                        phi_x, f.dphi_x, theta_x, f.dtheta_x,
-                        phi_p_x, dphi_p_x, th_p_x, dth_p_x, tau_x,
-                    )  # fmt: skip
-                    cy = ctrl_y.update(
-                        phi_y, f.dphi_y, theta_y, f.dtheta_y,
-                        phi_p_y, dphi_p_y, th_p_y, dth_p_y, tau_y,
-                    )  # fmt: skip
-                    scale = sm.current_scale(t)
-                    if scale != 1.0:
-                        cx *= scale
-                        cy *= scale
-                    enable = True
-                else:
-                    cx = cy = 0.0
-                    enable = state is State.ARMED
-                for st in stalls:
+                # --- control and write -----------------------------------------------------
+                cx, cy, enable = self._control(t, f)
+                for st in spec.stalls:  # injected controller-side faults (tests, demos)
                     if st.at_s <= t < st.until_s and k % st.every == 0:
                         clock.stall_ns(int(st.ms * 1e6))
-                link.send_commands(cx, cy, enable)
+                self._write(k, cx, cy, enable)
                 t_cmd = 0 if lockstep else now_ns()
-                if estop_repeat and sm.state is State.FAULT and k > sm.fault_cycle:
-                    link.send_estop(int(sm.fault_reason.reason.estop))
-                    estop_repeat = 0
-                if poll is not None:
-                    poll()
-                if k % hb_every == 0:
-                    link.send_heartbeat(_node_state(sm))
 
-                # --- telemetry ------------------------------------------------------------
-                col_t[k] = t
-                col_state[k] = int(sm.state)
-                col_enable[k] = 1 if enable else 0
-                col_valid[k] = f.fresh_mask
-                col_flate[k] = f.frames_late
-                col_fmiss[k] = 4 - f.fresh_mask.bit_count()
-                col_crc[k] = f.crc_errors
-                phi_x_c[k] = phi_x
-                phi_y_c[k] = phi_y
-                dphi_x_c[k] = f.dphi_x
-                dphi_y_c[k] = f.dphi_y
-                th_x_c[k] = theta_x
-                th_y_c[k] = theta_y
-                dth_x_c[k] = f.dtheta_x
-                dth_y_c[k] = f.dtheta_y
-                pos_x_c[k] = pos_x
-                pos_y_c[k] = pos_y
-                if sm.balancing:
-                    phir_x_c[k] = ctrl_x.phi_d
-                    phir_y_c[k] = ctrl_y.phi_d
-                    phic_x_c[k] = ctrl_x.phi_c
-                    phic_y_c[k] = ctrl_y.phi_c
+                # --- record ---------------------------------------------------------------
+                self._record(k, t, f, cx, cy, enable, pos_x, pos_y, pos_ref_x, pos_ref_y)
+                if lockstep:  # simulated time: no wall-clock measurements
+                    self._col_late[k] = self._col_collect[k] = self._col_compute[k] = 0
                 else:
-                    phir_x_c[k] = phir_y_c[k] = phic_x_c[k] = phic_y_c[k] = 0.0
-                thr_x_c[k] = th_p_x
-                thr_y_c[k] = th_p_y
-                posr_x_c[k] = pos_ref_x
-                posr_y_c[k] = pos_ref_y
-                cur_x_c[k] = cx
-                cur_y_c[k] = cy
-                ds_x_c[k] = f.drive_state_x
-                ds_y_c[k] = f.drive_state_y
-                col_late_ns[k] = lateness
-                if lockstep:
-                    col_collect_ns[k] = 0
-                    col_compute_ns[k] = 0
-                else:
-                    col_collect_ns[k] = t_in - now if t_in > now else 0
-                    col_compute_ns[k] = t_cmd - t_in
+                    self._col_late[k] = lateness
+                    self._col_collect[k] = t_in - now if t_in > now else 0
+                    self._col_compute[k] = t_cmd - t_in
                 k += 1
-                tel.n = k
+                self.telemetry.n = k
                 self.cycle = k
 
-                # --- end of run ----------------------------------------------------------
-                if sm.done:
-                    if linger < 0:
-                        linger = LINGER_CYCLES
-                    elif linger == 0:
-                        break
-                    else:
-                        linger -= 1
+                # --- end of run --------------------------------------------------------------
+                if sm.done and self._linger_done():
+                    break
                 if k >= capacity:  # cannot happen by sizing; never write past the buffer
-                    if sm.state is not State.FAULT:
-                        sm.fault(k - 1, Fault(FaultReason.INTERNAL_ERROR, "telemetry buffer full"))
+                    self._fault(k - 1, Fault(FaultReason.INTERNAL_ERROR, "telemetry buffer full"))
                     break
 
-                # --- next deadline: skip whole missed periods -----------------------------
+                # --- next deadline: skip whole missed periods ------------------------------
                 if lockstep:
                     col_skipped[k - 1] = 0
                 else:
@@ -532,33 +376,247 @@ class ControlLoop:
                         col_skipped[k - 1] = 0
                         overrun = False
         except BaseException as exc:
-            # Bug or interrupt inside the loop: make the robot safe before anything else.
-            try:
-                link.send_commands(0.0, 0.0, False)
-                link.send_estop(int(FaultReason.INTERNAL_ERROR.estop))
-            finally:
-                if sm.state is not State.FAULT:
-                    sm.fault(k, Fault(FaultReason.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}"))
-                result_end = "internal_error"
-                tel.n = k
+            self._safe_after_exception(k, exc)
             raise
         finally:
             self.wall_s = time.perf_counter() - wall0
-        end = result_end or ("fault" if sm.state is State.FAULT else sm.end_reason)
         return RunResult(
             cycles=k,
             state=sm.state,
-            end_reason=end,
+            end_reason="fault" if sm.state is State.FAULT else sm.end_reason,
             fault_reason=sm.fault_reason,
             fault_cycle=sm.fault_cycle,
-            final_position_error_m=final_err,
+            final_position_error_m=self._final_err,
             overruns=overruns,
             skipped_periods=skipped_total,
             wall_s=self.wall_s,
         )
 
+    # --- phases of the cycle ----------------------------------------------------------------
+
+    def _read(self, k: int, t: float, sensor_deadline_ns: int) -> None:
+        """SYNC, then the cycle's frames: polled (in-process simulator) or collected."""
+        link = self.link
+        link.begin_cycle(k, t)
+        link.send_sync()
+        try:
+            if self.poll is not None:
+                self.poll()
+                link.drain()
+            elif self.spec.lockstep:
+                now_ns = self.clock.now_ns
+                link.collect(now_ns() + int(self.spec.lockstep_timeout_s * 1e9), now_ns)
+            else:
+                link.collect(sensor_deadline_ns, self.clock.now_ns)
+        except can.CanError as exc:
+            self._fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
+
+    def _plan_row(self, i: int) -> None:
+        """TRACK: the references of plan row ``i`` (θ relative to the TRACK start)."""
+        ref = self.ref
+        ref.phi_x = self._p_phi_x[i]
+        ref.phi_y = self._p_phi_y[i]
+        ref.dphi_x = self._p_dphi_x[i]
+        ref.dphi_y = self._p_dphi_y[i]
+        ref.th_x = ref.th0_x + self._p_th_x[i]
+        ref.th_y = ref.th0_y + self._p_th_y[i]
+        ref.dth_x = self._p_dth_x[i]
+        ref.dth_y = self._p_dth_y[i]
+        ref.tau_x = self._p_tau_x[i]
+        ref.tau_y = self._p_tau_y[i]
+
+    def _step_state(self, t: float, k: int, f: CycleFrames, track_err: float) -> None:
+        """Advance the state machine by one cycle; transitions go to :meth:`_entered`."""
+        sm = self.sm
+        prev = sm.state
+        ready = f.fresh_mask == 0b1111 and f.imu_valid and all(f.heard)
+        tilt = abs(f.phi_x) if abs(f.phi_x) > abs(f.phi_y) else abs(f.phi_y)
+        sm.update(t, k, nodes_ready=ready, tilt_abs_max_rad=tilt, plan_time_s=t - self._t_track)
+        new = sm.state
+        if new is State.FAULT:  # arming timed out
+            self._announce_fault()
+        elif new is not prev:
+            self._entered(new, prev, t, f, track_err)
+        if new is State.HOLD:
+            self._final_err = track_err  # the last HOLD cycle's error is the final one
+
+    def _control(self, t: float, f: CycleFrames) -> tuple[float, float, bool]:
+        """The control laws while balancing (scaled by the STOP ramp); else zero current."""
+        sm = self.sm
+        state = sm.state
+        if (
+            state is State.BALANCE
+            or state is State.TRACK
+            or state is State.HOLD
+            or (state is State.STOP and not sm.done)
+        ):
+            ref = self.ref
+            cx = self.ctrl.x.update(
+                f.phi_x, f.dphi_x, f.theta_x, f.dtheta_x,
+                ref.phi_x, ref.dphi_x, ref.th_x, ref.dth_x, ref.tau_x,
+            )  # fmt: skip
+            cy = self.ctrl.y.update(
+                f.phi_y, f.dphi_y, f.theta_y, f.dtheta_y,
+                ref.phi_y, ref.dphi_y, ref.th_y, ref.dth_y, ref.tau_y,
+            )  # fmt: skip
+            scale = sm.current_scale(t)
+            if scale != 1.0:
+                cx *= scale
+                cy *= scale
+            return cx, cy, True
+        return 0.0, 0.0, state is State.ARMED
+
+    def _write(self, k: int, cx: float, cy: float, enable: bool) -> None:
+        """The commands (and a FAULT's repeated ESTOP), the simulator's turn, the heartbeat."""
+        link = self.link
+        link.send_commands(cx, cy, enable)
+        sm = self.sm
+        if self._estop_repeat and sm.state is State.FAULT and k > sm.fault_cycle:
+            link.send_estop(int(sm.fault_reason.reason.estop))
+            self._estop_repeat = False
+        if self.poll is not None:
+            self.poll()
+        if k % self._hb_every == 0:
+            link.send_heartbeat(_node_state(sm))
+
+    def _record(
+        self,
+        k: int,
+        t: float,
+        f: CycleFrames,
+        cx: float,
+        cy: float,
+        enable: bool,
+        pos_x: float,
+        pos_y: float,
+        pos_ref_x: float,
+        pos_ref_y: float,
+    ) -> None:
+        """Row ``k`` of the preallocated telemetry (no allocation, no I/O)."""
+        sm = self.sm
+        ref = self.ref
+        self._col_t[k] = t
+        self._col_state[k] = int(sm.state)
+        self._col_enable[k] = 1 if enable else 0
+        self._col_valid[k] = f.fresh_mask
+        self._col_flate[k] = f.frames_late
+        self._col_fmiss[k] = 4 - f.fresh_mask.bit_count()
+        self._col_crc[k] = f.crc_errors
+        self._phi_x[k] = f.phi_x
+        self._phi_y[k] = f.phi_y
+        self._dphi_x[k] = f.dphi_x
+        self._dphi_y[k] = f.dphi_y
+        self._th_x[k] = f.theta_x
+        self._th_y[k] = f.theta_y
+        self._dth_x[k] = f.dtheta_x
+        self._dth_y[k] = f.dtheta_y
+        self._pos_x[k] = pos_x
+        self._pos_y[k] = pos_y
+        if sm.balancing:
+            cx_, cy_ = self.ctrl.x, self.ctrl.y
+            self._phir_x[k] = cx_.phi_d
+            self._phir_y[k] = cy_.phi_d
+            self._phic_x[k] = cx_.phi_c
+            self._phic_y[k] = cy_.phi_c
+        else:
+            self._phir_x[k] = self._phir_y[k] = self._phic_x[k] = self._phic_y[k] = 0.0
+        self._thr_x[k] = ref.th_x
+        self._thr_y[k] = ref.th_y
+        self._posr_x[k] = pos_ref_x
+        self._posr_y[k] = pos_ref_y
+        self._cur_x[k] = cx
+        self._cur_y[k] = cy
+        self._ds_x[k] = f.drive_state_x
+        self._ds_y[k] = f.drive_state_y
+
+    # --- transitions (rare: not on the per-cycle path) ---------------------------------------
+
+    def _set_origin(self, f: CycleFrames) -> None:
+        """The floor origin: where the robot stands when all four frames first arrive."""
+        r_ball = self._r_ball_m
+        self._origin_x = r_ball * (f.theta_x + f.phi_x)
+        self._origin_y = r_ball * (f.theta_y + f.phi_y)
+        self._have_origin = True
+
+    def _entered(self, new: State, prev: State, t: float, f: CycleFrames, track_err: float) -> None:
+        """The state machine entered ``new``: set the references it starts from."""
+        ref = self.ref
+        if new is State.BALANCE:
+            # Station keeping where the robot stands; controller from rest.
+            self.ctrl.reset(0.0, 0.0)
+            ref.th_x, ref.th_y = f.theta_x, f.theta_y
+            ref.phi_x = ref.phi_y = ref.dphi_x = ref.dphi_y = 0.0
+            ref.dth_x = ref.dth_y = ref.tau_x = ref.tau_y = 0.0
+        elif new is State.TRACK:
+            # The plan starts here, relative to the current position.
+            ref.th0_x, ref.th0_y = f.theta_x, f.theta_y
+            self._t_track = t
+            self._plan_row(0)
+        elif new is State.HOLD:
+            self._plan_row(self._plan_rows - 1)
+            ref.dphi_x = ref.dphi_y = ref.dth_x = ref.dth_y = 0.0
+        elif new is State.STOP and prev is State.HOLD:
+            self._final_err = track_err
+
+    def _fault(self, k: int, fault: Fault) -> None:
+        """Enter FAULT in cycle ``k``: this cycle already commands zero current, Enable = 0
+        and sends the ESTOP with the reason's code; the next cycle repeats the ESTOP."""
+        if self.sm.state is State.FAULT:
+            return
+        self.sm.fault(k, fault)
+        self._announce_fault()
+
+    def _announce_fault(self) -> None:
+        self.link.send_estop(int(self.sm.fault_reason.reason.estop))
+        self._estop_repeat = True
+
+    def _linger_done(self) -> bool:
+        """After the state machine is done, ``LINGER_CYCLES`` more cycles with the drives
+        off, so the telemetry shows the safe state the drives report."""
+        if self._linger < 0:
+            self._linger = LINGER_CYCLES
+        elif self._linger == 0:
+            return True
+        else:
+            self._linger -= 1
+        return False
+
+    def _safe_after_exception(self, k: int, exc: BaseException) -> None:
+        """A bug or an interrupt inside the loop: make the robot safe before anything else."""
+        try:
+            self.link.send_commands(0.0, 0.0, False)
+            self.link.send_estop(int(FaultReason.INTERNAL_ERROR.estop))
+        finally:
+            if self.sm.state is not State.FAULT:
+                self.sm.fault(k, Fault(FaultReason.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}"))
+            self.telemetry.n = k
+
+    def _bind_columns(self, tel: Telemetry) -> None:
+        """The telemetry columns as attributes (one lookup each per cycle)."""
+        v = tel.views
+        self._col_t, self._col_state, self._col_enable = v["t"], v["state"], v["enable"]
+        self._col_valid, self._col_skipped = v["valid_mask"], v["skipped_periods"]
+        self._col_late, self._col_collect = v["lateness_ns"], v["collect_ns"]
+        self._col_compute = v["compute_ns"]
+        self._col_flate, self._col_fmiss = v["frames_late"], v["frames_missing"]
+        self._col_crc = v["crc_errors"]
+        self._phi_x, self._phi_y, self._dphi_x, self._dphi_y = (
+            v["phi_x"], v["phi_y"], v["dphi_x"], v["dphi_y"],
+        )  # fmt: skip
+        self._th_x, self._th_y, self._dth_x, self._dth_y = (
+            v["theta_x"], v["theta_y"], v["dtheta_x"], v["dtheta_y"],
+        )  # fmt: skip
+        self._pos_x, self._pos_y = v["pos_x"], v["pos_y"]
+        self._phir_x, self._phir_y = v["phi_ref_x"], v["phi_ref_y"]
+        self._phic_x, self._phic_y = v["phi_c_x"], v["phi_c_y"]
+        self._thr_x, self._thr_y = v["theta_ref_x"], v["theta_ref_y"]
+        self._posr_x, self._posr_y = v["pos_ref_x"], v["pos_ref_y"]
+        self._cur_x, self._cur_y = v["current_cmd_x"], v["current_cmd_y"]
+        self._ds_x, self._ds_y = v["drive_state_x"], v["drive_state_y"]
+
 
 def _node_state(sm: StateMachine) -> int:
+    """The controller's heartbeat NodeState for the state machine's state."""
     st = sm.state
     if st is State.FAULT:
         return int(NodeState.FAULT)

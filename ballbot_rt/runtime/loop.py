@@ -226,6 +226,8 @@ class ControlLoop:
         self.safety = SafetyMonitor(cfg, link.schedule.answers, link.node_names)
         self.params = ControlParams.from_config(cfg, feedforward=spec.feedforward)
         self.ctrl = BallbotController(self.params)
+        self._ctrl_x, self._ctrl_y = self.ctrl.x, self.ctrl.y
+        self._update_x, self._update_y = self.ctrl.x.update, self.ctrl.y.update
         self.stop_request: str | None = None  # set from a signal handler: "SIGINT", …
         self.cycle = 0
         self.wall_s = math.nan
@@ -239,21 +241,15 @@ class ControlLoop:
         self._final_err = math.nan
         self._estop_repeat = False
         self._linger = -1  # cycles left after the state machine is done (−1: not done yet)
-        # Plan rows as lists of floats: indexing them on the hot path yields plain floats.
+        # Plan rows as tuples of plain floats (one index + one unpack per TRACK cycle):
+        # (φ_x, φ_y, φ̇_x, φ̇_y, θ_x, θ_y, θ̇_x, θ̇_y, τ_x, τ_y), θ relative to the plan start.
         if plan is not None:
-            self._plan_rows = len(plan.t)
-            rows = {
-                name: (getattr(plan, name)[:, 0].tolist(), getattr(plan, name)[:, 1].tolist())
-                for name in ("phi", "dphi", "theta", "dtheta", "tau_ff")
-            }
+            cols = [plan.phi, plan.dphi, plan.theta, plan.dtheta, plan.tau_ff]
+            table = [c[:, j].tolist() for c in cols for j in (0, 1)]
+            self._rows: list[tuple[float, ...]] = list(zip(*table, strict=True))
         else:
-            self._plan_rows = 0
-            rows = {n: ([], []) for n in ("phi", "dphi", "theta", "dtheta", "tau_ff")}
-        (self._p_phi_x, self._p_phi_y) = rows["phi"]
-        (self._p_dphi_x, self._p_dphi_y) = rows["dphi"]
-        (self._p_th_x, self._p_th_y) = rows["theta"]
-        (self._p_dth_x, self._p_dth_y) = rows["dtheta"]
-        (self._p_tau_x, self._p_tau_y) = rows["tau_ff"]
+            self._rows = []
+        self._plan_rows = len(self._rows)
         self._bind_columns(telemetry)
 
     def request_stop(self, why: str) -> None:
@@ -414,16 +410,12 @@ class ControlLoop:
     def _plan_row(self, i: int) -> None:
         """TRACK: the references of plan row ``i`` (θ relative to the TRACK start)."""
         ref = self.ref
-        ref.phi_x = self._p_phi_x[i]
-        ref.phi_y = self._p_phi_y[i]
-        ref.dphi_x = self._p_dphi_x[i]
-        ref.dphi_y = self._p_dphi_y[i]
-        ref.th_x = ref.th0_x + self._p_th_x[i]
-        ref.th_y = ref.th0_y + self._p_th_y[i]
-        ref.dth_x = self._p_dth_x[i]
-        ref.dth_y = self._p_dth_y[i]
-        ref.tau_x = self._p_tau_x[i]
-        ref.tau_y = self._p_tau_y[i]
+        (
+            ref.phi_x, ref.phi_y, ref.dphi_x, ref.dphi_y, th_x, th_y,
+            ref.dth_x, ref.dth_y, ref.tau_x, ref.tau_y,
+        ) = self._rows[i]  # fmt: skip
+        ref.th_x = ref.th0_x + th_x
+        ref.th_y = ref.th0_y + th_y
 
     def _step_state(self, t: float, k: int, f: CycleFrames, track_err: float) -> None:
         """Advance the state machine by one cycle; transitions go to :meth:`_entered`."""
@@ -451,11 +443,11 @@ class ControlLoop:
             or (state is State.STOP and not sm.done)
         ):
             ref = self.ref
-            cx = self.ctrl.x.update(
+            cx = self._update_x(
                 f.phi_x, f.dphi_x, f.theta_x, f.dtheta_x,
                 ref.phi_x, ref.dphi_x, ref.th_x, ref.dth_x, ref.tau_x,
             )  # fmt: skip
-            cy = self.ctrl.y.update(
+            cy = self._update_y(
                 f.phi_y, f.dphi_y, f.theta_y, f.dtheta_y,
                 ref.phi_y, ref.dphi_y, ref.th_y, ref.dth_y, ref.tau_y,
             )  # fmt: skip
@@ -494,40 +486,46 @@ class ControlLoop:
     ) -> None:
         """Row ``k`` of the preallocated telemetry (no allocation, no I/O)."""
         sm = self.sm
-        ref = self.ref
-        self._col_t[k] = t
-        self._col_state[k] = int(sm.state)
-        self._col_enable[k] = 1 if enable else 0
-        self._col_valid[k] = f.fresh_mask
-        self._col_flate[k] = f.frames_late
-        self._col_fmiss[k] = 4 - f.fresh_mask.bit_count()
-        self._col_crc[k] = f.crc_errors
-        self._phi_x[k] = f.phi_x
-        self._phi_y[k] = f.phi_y
-        self._dphi_x[k] = f.dphi_x
-        self._dphi_y[k] = f.dphi_y
-        self._th_x[k] = f.theta_x
-        self._th_y[k] = f.theta_y
-        self._dth_x[k] = f.dtheta_x
-        self._dth_y[k] = f.dtheta_y
-        self._pos_x[k] = pos_x
-        self._pos_y[k] = pos_y
+        (
+            c_t, c_state, c_enable, c_valid, c_flate, c_fmiss, c_crc,
+            phi_x, phi_y, dphi_x, dphi_y, th_x, th_y, dth_x, dth_y, p_x, p_y,
+            phir_x, phir_y, phic_x, phic_y, thr_x, thr_y, posr_x, posr_y,
+            cur_x, cur_y, ds_x, ds_y,
+        ) = self._cols  # fmt: skip
+        c_t[k] = t
+        c_state[k] = int(sm.state)
+        c_enable[k] = 1 if enable else 0
+        c_valid[k] = f.fresh_mask
+        c_flate[k] = f.frames_late
+        c_fmiss[k] = 4 - f.fresh_mask.bit_count()
+        c_crc[k] = f.crc_errors
+        phi_x[k] = f.phi_x
+        phi_y[k] = f.phi_y
+        dphi_x[k] = f.dphi_x
+        dphi_y[k] = f.dphi_y
+        th_x[k] = f.theta_x
+        th_y[k] = f.theta_y
+        dth_x[k] = f.dtheta_x
+        dth_y[k] = f.dtheta_y
+        p_x[k] = pos_x
+        p_y[k] = pos_y
         if sm.balancing:
-            cx_, cy_ = self.ctrl.x, self.ctrl.y
-            self._phir_x[k] = cx_.phi_d
-            self._phir_y[k] = cy_.phi_d
-            self._phic_x[k] = cx_.phi_c
-            self._phic_y[k] = cy_.phi_c
+            ctrl_x, ctrl_y = self._ctrl_x, self._ctrl_y
+            phir_x[k] = ctrl_x.phi_d
+            phir_y[k] = ctrl_y.phi_d
+            phic_x[k] = ctrl_x.phi_c
+            phic_y[k] = ctrl_y.phi_c
         else:
-            self._phir_x[k] = self._phir_y[k] = self._phic_x[k] = self._phic_y[k] = 0.0
-        self._thr_x[k] = ref.th_x
-        self._thr_y[k] = ref.th_y
-        self._posr_x[k] = pos_ref_x
-        self._posr_y[k] = pos_ref_y
-        self._cur_x[k] = cx
-        self._cur_y[k] = cy
-        self._ds_x[k] = f.drive_state_x
-        self._ds_y[k] = f.drive_state_y
+            phir_x[k] = phir_y[k] = phic_x[k] = phic_y[k] = 0.0
+        ref = self.ref
+        thr_x[k] = ref.th_x
+        thr_y[k] = ref.th_y
+        posr_x[k] = pos_ref_x
+        posr_y[k] = pos_ref_y
+        cur_x[k] = cx
+        cur_y[k] = cy
+        ds_x[k] = f.drive_state_x
+        ds_y[k] = f.drive_state_y
 
     # --- transitions (rare: not on the per-cycle path) ---------------------------------------
 
@@ -592,27 +590,18 @@ class ControlLoop:
             self.telemetry.n = k
 
     def _bind_columns(self, tel: Telemetry) -> None:
-        """The telemetry columns as attributes (one lookup each per cycle)."""
+        """The telemetry columns :meth:`_record` fills, in its order (one tuple unpack)."""
         v = tel.views
-        self._col_t, self._col_state, self._col_enable = v["t"], v["state"], v["enable"]
-        self._col_valid, self._col_skipped = v["valid_mask"], v["skipped_periods"]
-        self._col_late, self._col_collect = v["lateness_ns"], v["collect_ns"]
-        self._col_compute = v["compute_ns"]
-        self._col_flate, self._col_fmiss = v["frames_late"], v["frames_missing"]
-        self._col_crc = v["crc_errors"]
-        self._phi_x, self._phi_y, self._dphi_x, self._dphi_y = (
-            v["phi_x"], v["phi_y"], v["dphi_x"], v["dphi_y"],
+        self._col_skipped, self._col_late = v["skipped_periods"], v["lateness_ns"]
+        self._col_collect, self._col_compute = v["collect_ns"], v["compute_ns"]
+        names = (
+            "t", "state", "enable", "valid_mask", "frames_late", "frames_missing", "crc_errors",
+            "phi_x", "phi_y", "dphi_x", "dphi_y", "theta_x", "theta_y", "dtheta_x", "dtheta_y",
+            "pos_x", "pos_y", "phi_ref_x", "phi_ref_y", "phi_c_x", "phi_c_y",
+            "theta_ref_x", "theta_ref_y", "pos_ref_x", "pos_ref_y",
+            "current_cmd_x", "current_cmd_y", "drive_state_x", "drive_state_y",
         )  # fmt: skip
-        self._th_x, self._th_y, self._dth_x, self._dth_y = (
-            v["theta_x"], v["theta_y"], v["dtheta_x"], v["dtheta_y"],
-        )  # fmt: skip
-        self._pos_x, self._pos_y = v["pos_x"], v["pos_y"]
-        self._phir_x, self._phir_y = v["phi_ref_x"], v["phi_ref_y"]
-        self._phic_x, self._phic_y = v["phi_c_x"], v["phi_c_y"]
-        self._thr_x, self._thr_y = v["theta_ref_x"], v["theta_ref_y"]
-        self._posr_x, self._posr_y = v["pos_ref_x"], v["pos_ref_y"]
-        self._cur_x, self._cur_y = v["current_cmd_x"], v["current_cmd_y"]
-        self._ds_x, self._ds_y = v["drive_state_x"], v["drive_state_y"]
+        self._cols = tuple(v[n] for n in names)
 
 
 def _node_state(sm: StateMachine) -> int:

@@ -1,7 +1,7 @@
 """One exception tree for the whole package (like python-can's ``CanError``).
 
 The CLIs turn any :class:`BallbotError` into one line on stderr and an exit code
-(DESIGN.md §6): input errors exit 2, faults exit 3. Anything else is a bug (exit 1).
+(docs/DESIGN.md §6.6): input errors exit 2, faults exit 3. Anything else is a bug (exit 1).
 """
 
 from __future__ import annotations

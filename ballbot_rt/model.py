@@ -1,4 +1,4 @@
-"""Planar ballbot model (paper §II, DESIGN.md §1). Pure functions, plain floats.
+"""Planar ballbot model (paper §II, docs/DESIGN.md §1). Pure functions, plain floats.
 
 Coordinates per vertical plane: q = [θ, φ], φ the body angle from vertical, θ the ball
 angle *relative to the body* (what the drive encoders measure). Ball position on the

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of the on-board loop (issue 4). Not a test: prints numbers.
+"""Benchmark of the on-board loop (docs/DESIGN.md §5). Not a test: prints numbers.
 
     .venv/bin/python tools/bench_loop.py [--seconds S] [--no-rt]
 

@@ -22,7 +22,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def run_main(handler: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
-    """Call ``handler(argv)`` and map errors to DESIGN.md §6 exit codes."""
+    """Call ``handler(argv)`` and map errors to docs/DESIGN.md §6.6 exit codes."""
     try:
         return handler(argv)
     except BallbotError as exc:

@@ -6,7 +6,7 @@
     ballbot-rt check [--hw FILE] [--sim] [--duration S] [--sync] [--json]
     ballbot-rt report RUN_DIR [--plot PNG] [--json]
 
-Exit codes (DESIGN.md §6): 0 done (also after a SIGINT/SIGTERM controlled stop); 2 bad
+Exit codes (docs/DESIGN.md §6.6): 0 done (also after a SIGINT/SIGTERM controlled stop); 2 bad
 input (one line); 3 the run ended in FAULT (safe stop done, reason printed) — for
 ``check``: a node is missing or frames fail their E2E checks; 1 internal error.
 """

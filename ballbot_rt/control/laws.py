@@ -1,4 +1,4 @@
-"""Per-plane balancing + tracking control law (paper §VI, Fig. 4/5; DESIGN.md §3).
+"""Per-plane balancing + tracking control law (paper §VI, Fig. 4/5; docs/DESIGN.md §3).
 
 Per plane (x uses pitch, y uses roll), at cycle k, from the measured body angle φ, rate φ̇,
 ball angle θ (encoder, *relative to the body*) and rate θ̇, and the plan's φ_p, φ̇_p, θ_p,

@@ -1,4 +1,4 @@
-"""Discrete PID in plain floats, for the control loop's hot path (DESIGN.md §3).
+"""Discrete PID in plain floats, for the control loop's hot path (docs/DESIGN.md §3.6).
 
 One :class:`Pid` per loop and plane. It is pure: no clock (the period ``dt_s`` is fixed at
 construction), no I/O, no allocation beyond the float results of ``update``.

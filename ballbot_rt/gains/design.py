@@ -1,6 +1,6 @@
 """Gain design and verification of the control cascade on the discrete closed loop.
 
-DESIGN.md §3: gains are justified by the *discrete-time* closed loop at the loop rate with
+docs/DESIGN.md §3.8: gains are justified by the *discrete-time* closed loop at the loop rate with
 its one-cycle delay, not only by trial. This module builds that loop from
 ``model.linearize`` (per plane, about upright rest) and the cascade of ``laws.py``:
 

@@ -23,7 +23,7 @@ from scipy.integrate import solve_ivp
 from ..control.laws import ControlParams, PlaneController
 from ..model import ModelParams, accelerations, ball_acceleration, feedforward_torque
 
-# Paper §V, 1 m experiment (DESIGN.md §2): amplitudes in degrees, t_f in seconds.
+# Paper §V, 1 m experiment (docs/DESIGN.md §2.8): amplitudes in degrees, t_f in seconds.
 PAPER_PHI_A1_DEG = 0.4062
 PAPER_PHI_A2_DEG = -0.4087
 PAPER_T_F_S = 19.54

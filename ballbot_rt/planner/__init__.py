@@ -1,5 +1,5 @@
 """Offline trajectory planner (paper §IV–V): Eq. 9/12 body angles, the ball from Eq. 8,
-``exact`` and ``nelder-mead`` optimisers, waypoint chains and plan files (DESIGN.md §6).
+``exact`` and ``nelder-mead`` optimisers, waypoint chains and plan files (docs/DESIGN.md §6.1).
 
 The optimisers need scipy; the on-board runtime only reads plan files. So only
 ``planfile`` is imported eagerly and the optimiser names load on first use (PEP 562) —

@@ -1,4 +1,4 @@
-"""Trajectory optimisation (paper §IV–V, DESIGN.md §2): ``exact`` and ``nelder-mead``.
+"""Trajectory optimisation (paper §IV–V, docs/DESIGN.md §2): ``exact`` and ``nelder-mead``.
 
 Both plan the two planes together with a shared duration t_f (the paper's 3-D planner).
 
@@ -666,7 +666,7 @@ def build_plan(
     vias: list[Boundary] | None = None,
     weights: Weights,
 ) -> Plan:
-    """Sample the segments at the control rate and attach the §6 metadata.
+    """Sample the segments at the control rate and attach the docs/DESIGN.md §6.1 metadata.
 
     ``vias`` are the middle configurations in floor coordinates (like ``start_xy`` and
     ``goal_xy``); the plan's ``pos`` is relative to the start.

@@ -1,4 +1,4 @@
-"""Plan files (DESIGN.md §6): ``.npz`` tables, one row per control cycle.
+"""Plan files (docs/DESIGN.md §6.1): ``.npz`` tables, one row per control cycle.
 
 Arrays: ``t`` (N,) [s]; (N, 2) with columns (x, y): ``phi``, ``dphi``, ``ddphi`` [rad,
 rad/s, rad/s²], ``theta``, ``dtheta`` [rad, rad/s], ``pos``, ``vel`` [m, m/s], ``tau_ff``
@@ -171,7 +171,7 @@ def _number(meta: dict[str, Any], key: str, src: str, *, positive: bool = True) 
 def validate_plan(
     plan: Plan, src: str, *, rate_hz: float | None = None, limits: Limits | None = None
 ) -> None:
-    """Every check of the §6 contract (also run before writing)."""
+    """Every check of the docs/DESIGN.md §6.1 contract (also run before writing)."""
     meta = plan.meta
     for key in META_KEYS:
         if key not in meta:
@@ -223,7 +223,7 @@ def validate_plan(
             f"{src}: meta.rate_hz: plan made for {plan_rate:g} Hz, the controller runs at "
             f"{rate_hz:g} Hz (re-plan with this hardware config)"
         )
-    # Model consistency: floor position x = r (θ + φ) (DESIGN.md §1), relative to the start.
+    # Model consistency: floor position x = r (θ + φ) (docs/DESIGN.md §1.1), relative to the start.
     for name, lhs, a, b in (
         ("pos", plan.pos, plan.theta, plan.phi),
         ("vel", plan.vel, plan.dtheta, plan.dphi),

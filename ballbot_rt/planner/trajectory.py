@@ -1,4 +1,4 @@
-"""Parametric body-angle trajectories (paper §IV–V, DESIGN.md §2). Pure, vectorised.
+"""Parametric body-angle trajectories (paper §IV–V, docs/DESIGN.md §2.1). Pure, vectorised.
 
 Time is local to a segment: ``t`` runs from 0 to the segment duration ``t_f_s`` (the
 paper's t0 = 0). With t_m = t_f / 2 the two sech arguments of Eq. 9 are

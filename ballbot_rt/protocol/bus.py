@@ -1,4 +1,4 @@
-"""python-can bus factory for the robot's CAN link (DESIGN.md §4).
+"""python-can bus factory for the robot's CAN link (docs/DESIGN.md §4.6).
 
 ``open_bus(cfg.can)`` builds a python-can bus from hw_config, with explicit arguments
 winning over the config (the CLIs pass ``--interface``/``--channel``). python-can's own

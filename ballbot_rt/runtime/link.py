@@ -1,4 +1,4 @@
-"""The controller's CAN node (DESIGN.md §4, docs/ARCHITECTURE.md "CAN protocol").
+"""The controller's CAN node (docs/DESIGN.md §4, docs/ARCHITECTURE.md "CAN protocol").
 
 Per cycle k: :meth:`ControllerLink.send_sync` (counter k mod 16) → the IMU and drives
 answer → :meth:`collect` / :meth:`drain` receive and classify the frames into the reused

@@ -1,4 +1,4 @@
-"""The fixed-rate control loop (DESIGN.md §5).
+"""The fixed-rate control loop (docs/DESIGN.md §5).
 
 Each cycle, at an absolute deadline on the monotonic clock (never ``sleep(period)``):
 

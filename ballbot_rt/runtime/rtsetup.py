@@ -1,4 +1,4 @@
-"""Best-effort real-time set-up of the loop thread (DESIGN.md §5).
+"""Best-effort real-time set-up of the loop thread (docs/DESIGN.md §5.6).
 
 Each step is tried on its own and reported; a refused step (no CAP_SYS_NICE, no
 RLIMIT_MEMLOCK, not Linux, …) is skipped with a warning and the run continues — a

@@ -1,5 +1,5 @@
 """Safety monitor: every check the run does each cycle, each with a configured threshold
-(``cfg.safety``) and a named FAULT reason (issue 4 §4).
+(``cfg.safety``) and a named FAULT reason (docs/DESIGN.md §5.5).
 
 The monitor is pure bookkeeping: the link fills a :class:`~ballbot_rt.runtime.link.CycleFrames`
 with what arrived this cycle, the loop passes it here with the cycle's timing, and

@@ -1,4 +1,4 @@
-"""The run's state machine (DESIGN.md §5). Pure: time comes in as an argument.
+"""The run's state machine (docs/DESIGN.md §5.4). Pure: time comes in as an argument.
 
     INIT ──all nodes heard, sensors valid──▶ ARMED ──upright for arm_hold_s──▶ BALANCE
     BALANCE ──settle_s (run) ──▶ TRACK ──plan finished──▶ HOLD ──hold_s──▶ STOP ──ramp──▶ done

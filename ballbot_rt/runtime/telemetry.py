@@ -1,8 +1,8 @@
-"""Run telemetry (DESIGN.md §6): preallocated per-cycle buffers, the CAN log, the run dir.
+"""Run telemetry (docs/DESIGN.md §6.3): preallocated per-cycle buffers, the CAN log, the run dir.
 
 * :class:`Telemetry` — one row per cycle, preallocated numpy columns sized before the
   loop starts; the loop writes plain floats/ints by index through memoryviews (no
-  allocation, no I/O). After the run :meth:`Telemetry.arrays` gives the DESIGN.md §6
+  allocation, no I/O). After the run :meth:`Telemetry.arrays` gives the docs/DESIGN.md §6.4
   arrays ((N, 2) columns (x, y) for per-plane quantities), N = cycles run.
 * :class:`CanLogger` — ``can.log`` in candump format (python-can's
   :class:`can.CanutilsLogWriter`), fed by a :class:`can.Notifier` thread reading a
@@ -89,7 +89,7 @@ class Telemetry:
         return self._arrays[name][: self.n]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """DESIGN.md §6 arrays of the recorded rows (copies; (N, 2) for per-plane columns)."""
+        """docs/DESIGN.md §6.4 arrays of the recorded rows (copies; (N, 2) for per-plane columns)."""
         n = self.n
         out: dict[str, np.ndarray] = {}
         for name in SCALAR_COLUMNS:

@@ -1,6 +1,6 @@
 """Plant physics of the simulator: both planes of the model, drives and sensors.
 
-Per plane (DESIGN.md §1; the paper assumes the x–z and y–z planes decoupled and
+Per plane (docs/DESIGN.md §1; the paper assumes the x–z and y–z planes decoupled and
 identical) the state is q = [θ, φ], q̇ and the drive current. Equation of motion (Eq. 1):
 
     M(φ) q̈ + C(φ, φ̇) + G(φ) + D(θ̇) = [τ, τ_ext]ᵀ

@@ -1,6 +1,6 @@
 """``ballbot-rt run | balance | check | report`` through the real entry point (in-process).
 
-Exit codes as DESIGN.md §6: 0 done, 2 bad input (one line, nothing written), 3 FAULT
+Exit codes as docs/DESIGN.md §6.6: 0 done, 2 bad input (one line, nothing written), 3 FAULT
 with the reason printed, 1 internal error.
 """
 

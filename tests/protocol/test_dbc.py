@@ -159,7 +159,7 @@ def test_cycle_times(db, hw: HwConfig) -> None:
 
 
 def test_resolution_fine_enough_for_control(db) -> None:
-    # issue 3: angle resolution ≤ 0.001°, rate ≤ 0.01°/s; current in mA
+    # docs/DESIGN.md §4.1: angle resolution ≤ 0.001°, rate ≤ 0.01°/s; current in mA
     angles = db.get_message_by_name("IMU_ANGLES")
     rates = db.get_message_by_name("IMU_RATES")
     for s in ("Pitch", "Roll"):
@@ -230,7 +230,7 @@ def test_header_constant(db) -> None:
 
 
 def test_frame_bits_match_design_budget() -> None:
-    # DESIGN.md §4: an 8-byte standard frame is 111 bits, 135 worst-case stuffed
+    # docs/DESIGN.md §4.5: an 8-byte standard frame is 111 bits, 135 worst-case stuffed
     assert frame_bits(8, stuffed=False) == 111
     assert frame_bits(8) == 135
     assert frame_bits(0, stuffed=False) == 47

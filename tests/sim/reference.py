@@ -29,7 +29,7 @@ def eq1_accelerations(
     friction: float,
     tau_body: float,
 ) -> tuple[float, float]:
-    """(θ̈, φ̈) from Eq. 1 transcribed from DESIGN.md §1 (Cramer's rule on the 2×2 M).
+    """(θ̈, φ̈) from Eq. 1 transcribed from docs/DESIGN.md §1.2 (Cramer's rule on the 2×2 M).
 
     M q̈ = [τ − D, τ_body] − C − G, with the body torque as the generalised force on φ.
     ``test_reference_equals_model_matrices`` ties it to model.mass_matrix & co.

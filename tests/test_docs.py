@@ -212,6 +212,17 @@ def test_design_sections_are_numbered_consistently(texts: dict[str, str]) -> Non
         assert n.rpartition(".")[0] in {"", *numbers}, f"§{n} has no parent section"
 
 
+def test_safety_section_lists_exactly_the_fault_reasons(texts: dict[str, str]) -> None:
+    """§5.5's table is the design's view of ``FaultReason``: same names, none missing."""
+    from ballbot_rt.runtime.reasons import FaultReason
+
+    text = texts[DESIGN]
+    section = text[text.index("### 5.5 ") :]
+    section = section[: section.index("\n### ")]
+    listed = re.findall(r"^\| `(\w+)` \|", section, flags=re.MULTILINE)
+    assert sorted(listed) == sorted(r.key for r in FaultReason)
+
+
 def test_every_design_citation_resolves(texts: dict[str, str], sections: set[str]) -> None:
     assert citation_problems(texts, sections) == []
 

@@ -13,7 +13,7 @@ in-process tests call). Order of events:
 5. always (done, FAULT, interrupt, internal error): stop the helpers, write
    ``telemetry.npz`` and ``summary.json`` atomically, move ``can.log`` into place.
 
-Exit codes (DESIGN.md §6): 0 the run completed — including a stop requested by
+Exit codes (docs/DESIGN.md §6.6): 0 the run completed — including a stop requested by
 SIGINT/SIGTERM, which is a controlled stop the operator asked for (``summary.json``
 ``end`` says which); 3 it ended in FAULT; 1 internal error (the exception propagates
 after the run dir is written).

@@ -1,4 +1,4 @@
-"""The cycle schedule of the wire protocol, read from the DBC (docs/DESIGN.md §4).
+"""The cycle schedule of the wire protocol, read from the DBC (docs/DESIGN.md §4.1).
 
 One home for every fact about *which* frames make up a control cycle and *who* sends
 them: the SYNC, the cyclic answers to it and their sender nodes, the controller's
@@ -89,7 +89,7 @@ def counter_delta(newer: int, older: int) -> int:
 
 
 def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
-    """Bits on the wire of a classic CAN data frame, 11-bit id (docs/DESIGN.md §4).
+    """Bits on the wire of a classic CAN data frame, 11-bit id (docs/DESIGN.md §4.5).
 
     Nominal 47 + 8·dlc (SOF…EOF plus the 3-bit intermission); worst-case bit stuffing
     adds ⌊(34 + 8·dlc − 1)/4⌋ (the 34 + 8·dlc bits from SOF to the CRC are stuffed).
@@ -231,7 +231,7 @@ class Schedule:
     def bus_load(
         self, codec: Codec, rate_hz: float, bitrate: int, n_nodes: int, heartbeat_period_s: float
     ) -> dict[str, Any]:
-        """Bus load of the cyclic schedule (the one formula; docs/DESIGN.md §4)."""
+        """Bus load of the cyclic schedule (the one formula; docs/DESIGN.md §4.5)."""
         nom = worst = 0
         frames = []
         for name in self.per_cycle:

@@ -277,6 +277,8 @@ def _fmt(v: Any, fmt: str, unit: str = "") -> str:
 
 
 def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
+    from ..runtime.session import host_stall_lines
+
     timing = s["timing_us"]
     rtf = s.get("real_time_factor")
     mode = "lockstep" if s["lockstep"] else "real time"
@@ -295,6 +297,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
         f"{_fmt(timing['compute']['p50'], '.0f')}/{_fmt(timing['compute']['p99'], '.0f')} µs · "
         f"bus load {s['bus_load']['load_percent']:.1f} % "
         f"({s['bus_load']['load_percent_worst']:.1f} % worst case)",
+        *host_stall_lines(s),  # in-process real time: host stalls, the safety profile
         f"  run dir {run_dir}",
     ]
     return "\n".join(lines)

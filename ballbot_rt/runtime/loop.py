@@ -18,8 +18,11 @@ Time modes:
   Without ``poll`` (simulator in another process, over vcan) the loop waits for the
   cycle's frames up to ``lockstep_timeout_s`` of wall time.
 
-A :class:`SimulatedClock` (time advances only by sleeping and by injected stalls) runs
-the real-time logic deterministically: the overrun tests use it.
+In-process real-time ``--sim`` runs on a :class:`SimTimeClock` shared with the simulator
+thread: wall-clock paced, paused while the whole process is frozen (the simulated world
+freezes with it; the stall is reported, not a fault). A :class:`SimulatedClock` (time
+advances only by sleeping and by injected stalls) runs the real-time logic
+deterministically: the overrun tests use it.
 
 The loop thread does no file I/O, no logging and allocates nothing of its own per cycle:
 telemetry goes into preallocated buffers (:class:`~.telemetry.Telemetry`), plan rows are
@@ -35,6 +38,7 @@ with Enable = 0 and an ESTOP; the ESTOP is repeated on the next cycle.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -102,6 +106,112 @@ class MonotonicClock:
         end = time.monotonic_ns() + duration_ns
         while time.monotonic_ns() < end:
             pass
+
+
+#: SimTimeClock defaults. Every wait on the clock is at most ``SIM_TIME_MAX_WAIT_S`` long,
+#: and both threads read it many times per period while they run, so a gap of more than
+#: ``SIM_TIME_STALL_THRESHOLD_S`` since the last reading by *any* thread means no thread
+#: ran: the whole process was frozen (host descheduling, a long GIL-holding call).
+SIM_TIME_MAX_WAIT_S = 0.002
+SIM_TIME_STALL_THRESHOLD_S = 0.010
+SIM_TIME_MAX_EVENTS = 32  # stall events kept (the count, total and longest cover them all)
+
+
+class SimTimeClock:
+    """Simulated time for in-process real-time ``--sim`` (ROS ``use_sim_time``, Gazebo).
+
+    Paced by ``time.monotonic_ns``, but it does not advance while the whole process is
+    frozen: a gap since the last reading by any thread longer than ``stall_threshold_ns``
+    is subtracted (simulated time pauses) and recorded as a host stall. The loop and the
+    simulator thread share one instance; readings are serialised by a lock, so the value
+    is monotonic across threads. :meth:`sleep_until_ns` sleeps in slices of at most
+    ``max_wait_ns`` and the simulator's receive waits are bounded to it, so an idle wait
+    never looks like a stall.
+    """
+
+    def __init__(
+        self,
+        *,
+        stall_threshold_s: float = SIM_TIME_STALL_THRESHOLD_S,
+        max_wait_s: float = SIM_TIME_MAX_WAIT_S,
+        max_events: int = SIM_TIME_MAX_EVENTS,
+        raw_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not 0.0 < max_wait_s < stall_threshold_s:
+            raise ValueError("SimTimeClock: need 0 < max_wait_s < stall_threshold_s")
+        self.stall_threshold_ns = round(stall_threshold_s * 1e9)
+        self.max_wait_s = max_wait_s
+        self._max_wait_ns = round(max_wait_s * 1e9)
+        self._raw_ns = raw_ns
+        self._sleep = sleep
+        self._lock = threading.Lock()
+        self._last_raw_ns = raw_ns()
+        self._paused_ns = 0
+        self.start_ns = 0  # simulated time of :meth:`begin` (stall times are relative to it)
+        self.stall_count = 0
+        self.stall_total_ns = 0
+        self.longest_stall_ns = 0
+        self.longest_stall_at_ns = 0  # simulated time (since begin) at which it happened
+        # preallocated: a stall is recorded on whichever thread notices it (maybe the loop's)
+        self._event_at_ns = [0] * max_events
+        self._event_ns = [0] * max_events
+
+    def now_ns(self) -> int:
+        """Simulated time [ns]: monotonic time minus every whole-process stall so far."""
+        with self._lock:
+            raw = self._raw_ns()
+            gap = raw - self._last_raw_ns
+            self._last_raw_ns = raw
+            if gap > self.stall_threshold_ns:
+                self._paused_ns += gap
+                self._record(raw - self._paused_ns - self.start_ns, gap)
+            return raw - self._paused_ns
+
+    def now_s(self) -> float:
+        """Simulated time [s] (the simulator's clock: plant, drive watchdog, heartbeats)."""
+        return self.now_ns() * 1e-9
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        """Sleep to a simulated-time deadline, in slices of at most ``max_wait_s``."""
+        max_wait_ns = self._max_wait_ns
+        while True:
+            remaining = deadline_ns - self.now_ns()
+            if remaining <= 0:
+                return
+            self._sleep((remaining if remaining < max_wait_ns else max_wait_ns) * 1e-9)
+
+    def stall_ns(self, duration_ns: int) -> None:
+        """Busy for ``duration_ns`` (a CPU hog on the loop thread, not a process freeze:
+        it keeps reading the clock, so simulated time runs on and the loop overruns)."""
+        end = self.now_ns() + duration_ns
+        while self.now_ns() < end:
+            pass
+
+    def begin(self) -> None:
+        """Start of the run: forget stalls so far (set-up), time stalls from here."""
+        start = self.now_ns()
+        with self._lock:
+            self.start_ns = start
+            self.stall_count = self.stall_total_ns = 0
+            self.longest_stall_ns = self.longest_stall_at_ns = 0
+
+    def stalls(self) -> list[tuple[float, float]]:
+        """The recorded stalls as (simulated time since :meth:`begin` [s], length [s])."""
+        with self._lock:
+            n = min(self.stall_count, len(self._event_ns))
+            return [(self._event_at_ns[i] * 1e-9, self._event_ns[i] * 1e-9) for i in range(n)]
+
+    def _record(self, at_ns: int, gap_ns: int) -> None:
+        i = self.stall_count
+        if i < len(self._event_ns):
+            self._event_at_ns[i] = at_ns
+            self._event_ns[i] = gap_ns
+        self.stall_count = i + 1
+        self.stall_total_ns += gap_ns
+        if gap_ns > self.longest_stall_ns:
+            self.longest_stall_ns = gap_ns
+            self.longest_stall_at_ns = at_ns
 
 
 class SimulatedClock:
@@ -196,7 +306,7 @@ class ControlLoop:
         telemetry: Telemetry,
         *,
         poll: Callable[[], object] | None = None,
-        clock: MonotonicClock | SimulatedClock | None = None,
+        clock: MonotonicClock | SimTimeClock | SimulatedClock | None = None,
     ) -> None:
         if spec.lockstep and clock is not None:
             raise ValueError("lockstep runs on simulated time: no clock")

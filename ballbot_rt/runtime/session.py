@@ -44,7 +44,15 @@ from ..protocol.codec import Codec
 from ..protocol.constants import heartbeat_message
 from . import rtsetup
 from .link import CYCLIC_MESSAGES, ControllerLink
-from .loop import ControlLoop, MonotonicClock, RunResult, RunSpec, SimulatedClock, Stall
+from .loop import (
+    ControlLoop,
+    MonotonicClock,
+    RunResult,
+    RunSpec,
+    SimTimeClock,
+    SimulatedClock,
+    Stall,
+)
 from .safety import check_plan_matches_model
 from .states import State
 from .telemetry import (
@@ -64,14 +72,75 @@ EXIT_INTERNAL = 1
 EXIT_FAULT = 3
 
 GIL_SWITCH_INTERVAL_S = 100e-6
-SIM_SENSOR_DEADLINE_FRACTION = 0.8
-#: In-process real-time simulation only: a scheduling hiccup of the shared-GIL Python
-#: process (seen: 5–10 ms stalls every few runs on a 2-vCPU VM, lateness and collect
-#: times both jump) must not read as a dead IMU or a loop that cannot keep up. The
-#: simulated drives' own watchdog (drive.watchdog_s, 50 ms) still stops the robot.
-SIM_STALL_TOLERANCE_S = 0.04
+HOST_STALL_EVENTS_KEPT = 20  # summary.json host_stalls.events: the longest ones, by time
 
 _channel_numbers = itertools.count(1)
+
+
+@dataclass(frozen=True)
+class SafetyProfile:
+    """A named adjustment of the YAML's safety values for one kind of run (never silent:
+    printed at the start, recorded in ``summary.json`` ``safety_profile``; ``config``
+    keeps the YAML's own values)."""
+
+    name: str
+    why: str
+    sensor_deadline_fraction: float  # at least this fraction of the period
+    stall_tolerance_s: float  # the cycle-count budgets cover at least this long
+
+    _BUDGETS = ("sensor_timeout_cycles", "stale_limit_cycles", "overrun_in_a_row")
+
+    def apply(self, cfg: HwConfig) -> HwConfig:
+        """``cfg`` with this profile's safety values (each only ever widened)."""
+        s = cfg.safety
+        stall_cycles = round(self.stall_tolerance_s * cfg.control.rate_hz)
+        widened: dict[str, Any] = {
+            "sensor_deadline_fraction": max(
+                s.sensor_deadline_fraction, self.sensor_deadline_fraction
+            )
+        }
+        widened.update({k: max(getattr(s, k), stall_cycles) for k in self._BUDGETS})
+        return dataclasses.replace(cfg, safety=dataclasses.replace(s, **widened))
+
+    def record(self, yaml_cfg: HwConfig) -> dict[str, Any]:
+        """``summary.json`` ``safety_profile``: name, why, effective and YAML values."""
+        eff = self.apply(yaml_cfg).safety
+        keys = ("sensor_deadline_fraction", *self._BUDGETS)
+        return {
+            "name": self.name,
+            "why": self.why,
+            "effective": {k: getattr(eff, k) for k in keys},
+            "yaml": {k: getattr(yaml_cfg.safety, k) for k in keys},
+        }
+
+    def describe(self, yaml_cfg: HwConfig) -> str:
+        """One line for the start of a run."""
+        r = self.record(yaml_cfg)
+        eff, yaml = r["effective"], r["yaml"]
+        period_ms = 1e3 / yaml_cfg.control.rate_hz
+        budgets = ", ".join(
+            f"{k} {eff[k]} (= {eff[k] * period_ms:g} ms; YAML {yaml[k]})" for k in self._BUDGETS
+        )
+        return (
+            f"safety profile: {self.name} (sensor deadline "
+            f"{100 * eff['sensor_deadline_fraction']:.0f} % of the period, YAML "
+            f"{100 * yaml['sensor_deadline_fraction']:.0f} %; {budgets})"
+        )
+
+
+#: In-process real-time ``--sim`` only. The simulator is a Python thread sharing the GIL:
+#: it answers a SYNC in ≈ 0.3 ms, up to ≈ 1 ms on a loaded machine — later than the
+#: robot's IMU and drives. And while whole-process freezes pause the simulated time
+#: (SimTimeClock), one thread alone can still be descheduled while the other runs (the
+#: simulator misses a few SYNCs, the loop wakes late): the cycle-count budgets cover
+#: 40 ms of that. The simulated drives' own watchdog (drive.watchdog_s) is unchanged.
+SIM_INPROCESS = SafetyProfile(
+    name="sim-inprocess",
+    why="the in-process simulator thread shares the GIL: it answers later than the "
+    "robot's nodes and is sometimes descheduled alone for a few cycles",
+    sensor_deadline_fraction=0.8,
+    stall_tolerance_s=0.04,
+)
 
 
 @dataclass
@@ -211,10 +280,17 @@ def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
 class _StatusLine(threading.Thread):
     """Live one-line status on a terminal, read from the telemetry buffers (never the loop)."""
 
-    def __init__(self, out: TextIO, tel: Telemetry, period_s: float = 0.25) -> None:
+    def __init__(
+        self,
+        out: TextIO,
+        tel: Telemetry,
+        clock: SimTimeClock | None = None,
+        period_s: float = 0.25,
+    ) -> None:
         super().__init__(name="ballbot-status", daemon=True)
         self._out = out
         self._tel = tel
+        self._clock = clock
         self._period_s = period_s
         self.stop_event = threading.Event()
         self.overruns = 0
@@ -238,10 +314,17 @@ class _StatusLine(threading.Thread):
         late = self._tel.column("lateness_ns")[lo:n]
         late_us = float(late.max()) / 1e3 if late.size else 0.0
         skipped = int(np.count_nonzero(self._tel.column("skipped_periods")[:n]))
+        c = self._clock
+        stalled = ""
+        if c is not None and c.stall_count:  # plain int reads: consistent enough for display
+            stalled = (
+                f"host stalled {c.longest_stall_ns / 1e6:.0f} ms at t = "
+                f"{c.longest_stall_at_ns * 1e-9:.1f} s (sim time paused; {c.stall_count}×) "
+            )
         self._out.write(
             f"\r{state:<7} t={a['t'][i]:7.2f}s pos=({a['pos_x'][i]:+.3f},{a['pos_y'][i]:+.3f}) m "
             f"tilt={tilt:4.2f}° I=({a['current_cmd_x'][i]:+5.2f},{a['current_cmd_y'][i]:+5.2f}) A "
-            f"late≤{late_us:6.0f}µs overruns={skipped}   "
+            f"late≤{late_us:6.0f}µs overruns={skipped} {stalled}  "
         )
         self._out.flush()
 
@@ -251,26 +334,16 @@ def run_session(opts: SessionOptions) -> SessionResult:
     spec = opts.spec
     if spec.plan is not None:  # a plan is only valid for the model and rate it was made for
         check_plan_matches_model(spec.plan.meta, cfg, opts.plan_path or "plan")
-    if opts.sim and not spec.lockstep and opts.clock is None:
-        # The in-process simulator is a Python thread sharing the GIL: it answers a SYNC
-        # in ≈ 0.3 ms, up to ≈ 1 ms on a loaded machine — later than the robot's IMU and
-        # drives. Give it SIM_SENSOR_DEADLINE_FRACTION of the period (recorded in
-        # summary.json config.safety); the robot's own deadline is used everywhere else.
-        # Likewise the cycle-count budgets get SIM_STALL_TOLERANCE_S of slack.
-        frac = max(cfg.safety.sensor_deadline_fraction, SIM_SENSOR_DEADLINE_FRACTION)
-        stall_cycles = round(SIM_STALL_TOLERANCE_S * cfg.control.rate_hz)
-        s = cfg.safety
-        cfg = dataclasses.replace(
-            cfg,
-            safety=dataclasses.replace(
-                s,
-                sensor_deadline_fraction=frac,
-                sensor_timeout_cycles=max(s.sensor_timeout_cycles, stall_cycles),
-                stale_limit_cycles=max(s.stale_limit_cycles, stall_cycles),
-                overrun_in_a_row=max(s.overrun_in_a_row, stall_cycles),
-            ),
-        )
-        opts = dataclasses.replace(opts, cfg=cfg)
+    # In-process real time (the simulator on its own thread): simulated time that pauses
+    # while the whole process is frozen, shared by the loop and the simulator, and the
+    # sim-inprocess safety profile. Lockstep, vcan and the robot keep the monotonic clock
+    # and the YAML's values: there a stall is real.
+    sim_time = opts.sim and not spec.lockstep and opts.clock is None
+    profile = SIM_INPROCESS if sim_time else None
+    sim_clock = SimTimeClock() if sim_time else None
+    if profile is not None:
+        print(profile.describe(cfg), file=sys.stderr)
+        cfg = profile.apply(cfg)  # the loop's values; opts.cfg (the YAML's) is recorded
     codec = Codec.from_config(cfg)
     if opts.sim:
         interface = "virtual"
@@ -323,22 +396,26 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 faults=opts.sim_faults,
                 seed=opts.seed,
                 codec=codec,
+                **({"clock": sim_clock.now_s} if sim_clock is not None else {}),
             )
         name = opts.run_name or (Path(opts.plan_path).stem if opts.plan_path else opts.mode)
         run_dir = make_run_dir(opts.log_dir, name)
         chan_name = str(channel or cfg.can.channel)
         logger = CanLogger(log_bus, run_dir / "can.log", chan_name)
-        clock: Any = None if spec.lockstep else (opts.clock or MonotonicClock())
+        clock: Any = None if spec.lockstep else (opts.clock or sim_clock or MonotonicClock())
         polled = spec.lockstep or opts.clock is not None
         poll = robot.poll if (robot is not None and polled) else None
         loop = ControlLoop(cfg, link, spec, tel, poll=poll, clock=clock)
         if robot is not None and poll is None:
+            # Its receive waits are bounded well below the clock's stall threshold, so an
+            # idle simulator is never mistaken for a frozen process.
+            wait = {"max_wait_s": sim_clock.max_wait_s} if sim_clock is not None else {}
             sim_thread = threading.Thread(
-                target=robot.run, args=(sim_stop,), name="ballbot-sim", daemon=True
+                target=robot.run, args=(sim_stop,), kwargs=wait, name="ballbot-sim", daemon=True
             )
             sim_thread.start()
         if opts.status is not None:
-            status = _StatusLine(opts.status, tel)
+            status = _StatusLine(opts.status, tel, sim_clock)
             status.start()
         if opts.install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -362,6 +439,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 if not s.ok and "not requested" not in s.detail:
                     print(f"warning: real-time set-up: {s.name} {s.detail}", file=sys.stderr)
         try:
+            if sim_clock is not None:
+                sim_clock.begin()  # host stalls count from here (not the set-up's)
             result = loop.run()
         finally:
             rtsetup.restore(steps)
@@ -401,6 +480,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
             wall_s=math.nan,
         )
     summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
+    summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
+    summary["host_stalls"] = (
+        host_stalls_summary(sim_clock, opts.cfg) if sim_clock is not None else None
+    )
     summary["can_log"] = log_error or "can.log"
     summary["frames"]["logged"] = logger.frames if logger is not None else 0
     arrays = tel.arrays()
@@ -520,3 +603,48 @@ def build_summary(
             "stats": dict(robot.stats),
         }
     return summary
+
+
+def host_stalls_summary(clock: SimTimeClock, cfg: HwConfig) -> dict[str, Any]:
+    """``summary.json`` ``host_stalls``: whole-process freezes the simulated time skipped."""
+    events = clock.stalls()
+    kept = sorted(sorted(events, key=lambda e: -e[1])[:HOST_STALL_EVENTS_KEPT])
+    longest_s = clock.longest_stall_ns * 1e-9
+    at_s = clock.longest_stall_at_ns * 1e-9
+    watchdog_s = cfg.drive.watchdog_s
+    warning = None
+    if longest_s > watchdog_s:
+        # On a robot the drives keep time while the computer stalls: their watchdog trips.
+        warning = (
+            f"would have faulted on hardware: host stalled {1e3 * longest_s:.0f} ms at "
+            f"t = {at_s:.1f} s, longer than drive.watchdog_s ({1e3 * watchdog_s:g} ms)"
+        )
+    return {
+        "clock": "simulated time, paused while the whole process is frozen",
+        "threshold_ms": clock.stall_threshold_ns / 1e6,
+        "count": clock.stall_count,
+        "total_ms": clock.stall_total_ns / 1e6,
+        "longest_ms": 1e3 * longest_s,
+        "longest_at_s": at_s if clock.stall_count else None,
+        "events": [{"at_s": a, "ms": 1e3 * d} for a, d in kept],
+        "events_not_listed": clock.stall_count - len(kept),
+        "warning": warning,
+    }
+
+
+def host_stall_lines(summary: dict[str, Any]) -> list[str]:
+    """Lines for the printed result: host stalls and the safety profile (may be none)."""
+    lines = []
+    hs = summary.get("host_stalls")
+    if hs and hs["count"]:
+        more = f" ({hs['count']} stalls, {hs['total_ms']:.0f} ms in all)" if hs["count"] > 1 else ""
+        lines.append(
+            f"  host stalled {hs['longest_ms']:.0f} ms at t = {hs['longest_at_s']:.1f} s — "
+            f"simulated time paused{more}"
+        )
+        if hs["warning"]:
+            lines.append(f"  warning: {hs['warning']}")
+    prof = summary.get("safety_profile")
+    if prof:
+        lines.append(f"  safety profile {prof['name']} (summary.json safety_profile)")
+    return lines

@@ -50,6 +50,7 @@ from .loop import (
     RunResult,
     RunSpec,
     SimTimeClock,
+    SimTimeView,
     SimulatedClock,
     Stall,
 )
@@ -319,7 +320,8 @@ class _StatusLine(threading.Thread):
         if c is not None and c.stall_count:  # plain int reads: consistent enough for display
             stalled = (
                 f"host stalled {c.longest_stall_ns / 1e6:.0f} ms at t = "
-                f"{c.longest_stall_at_ns * 1e-9:.1f} s (sim time paused; {c.stall_count}×) "
+                f"{c.longest_stall_at_ns * 1e-9:.1f} s — simulated time paused "
+                f"({c.stall_count}×) "
             )
         self._out.write(
             f"\r{state:<7} t={a['t'][i]:7.2f}s pos=({a['pos_x'][i]:+.3f},{a['pos_y'][i]:+.3f}) m "
@@ -327,6 +329,19 @@ class _StatusLine(threading.Thread):
             f"late≤{late_us:6.0f}µs overruns={skipped} {stalled}  "
         )
         self._out.flush()
+
+
+def _serve(robot: Any, stop: threading.Event, clock: SimTimeView | None) -> None:
+    """The simulator thread: ``robot.run`` until ``stop``; on simulated time its receive
+    waits are bounded well below the clock's stall threshold (an idle simulator never
+    looks frozen), and it leaves the clock when it ends, however it ends."""
+    if clock is None:
+        robot.run(stop)
+        return
+    try:
+        robot.run(stop, max_wait_s=clock.max_wait_s)
+    finally:
+        clock.leave()
 
 
 def run_session(opts: SessionOptions) -> SessionResult:
@@ -341,6 +356,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
     sim_time = opts.sim and not spec.lockstep and opts.clock is None
     profile = SIM_INPROCESS if sim_time else None
     sim_clock = SimTimeClock() if sim_time else None
+    loop_time = sim_clock.view("loop") if sim_clock is not None else None
+    sim_view = sim_clock.view("sim") if sim_clock is not None else None
     if profile is not None:
         print(profile.describe(cfg), file=sys.stderr)
         cfg = profile.apply(cfg)  # the loop's values; opts.cfg (the YAML's) is recorded
@@ -396,22 +413,19 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 faults=opts.sim_faults,
                 seed=opts.seed,
                 codec=codec,
-                **({"clock": sim_clock.now_s} if sim_clock is not None else {}),
+                **({"clock": sim_view.now_s} if sim_view is not None else {}),
             )
         name = opts.run_name or (Path(opts.plan_path).stem if opts.plan_path else opts.mode)
         run_dir = make_run_dir(opts.log_dir, name)
         chan_name = str(channel or cfg.can.channel)
         logger = CanLogger(log_bus, run_dir / "can.log", chan_name)
-        clock: Any = None if spec.lockstep else (opts.clock or sim_clock or MonotonicClock())
+        clock: Any = None if spec.lockstep else (opts.clock or loop_time or MonotonicClock())
         polled = spec.lockstep or opts.clock is not None
         poll = robot.poll if (robot is not None and polled) else None
         loop = ControlLoop(cfg, link, spec, tel, poll=poll, clock=clock)
         if robot is not None and poll is None:
-            # Its receive waits are bounded well below the clock's stall threshold, so an
-            # idle simulator is never mistaken for a frozen process.
-            wait = {"max_wait_s": sim_clock.max_wait_s} if sim_clock is not None else {}
             sim_thread = threading.Thread(
-                target=robot.run, args=(sim_stop,), kwargs=wait, name="ballbot-sim", daemon=True
+                target=_serve, args=(robot, sim_stop, sim_view), name="ballbot-sim", daemon=True
             )
             sim_thread.start()
         if opts.status is not None:
@@ -443,6 +457,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)
             result = loop.run()
         finally:
+            if loop_time is not None:
+                loop_time.leave()  # the simulator's time no longer waits for the loop
             rtsetup.restore(steps)
     except BaseException as exc:  # written up below, re-raised after the run dir is complete
         error = exc
@@ -620,13 +636,14 @@ def host_stalls_summary(clock: SimTimeClock, cfg: HwConfig) -> dict[str, Any]:
             f"t = {at_s:.1f} s, longer than drive.watchdog_s ({1e3 * watchdog_s:g} ms)"
         )
     return {
-        "clock": "simulated time, paused while the whole process is frozen",
+        "clock": "simulated time: stops while the host has frozen the loop or simulator thread",
         "threshold_ms": clock.stall_threshold_ns / 1e6,
         "count": clock.stall_count,
         "total_ms": clock.stall_total_ns / 1e6,
         "longest_ms": 1e3 * longest_s,
         "longest_at_s": at_s if clock.stall_count else None,
-        "events": [{"at_s": a, "ms": 1e3 * d} for a, d in kept],
+        "longest_frozen": clock.longest_who() or None,
+        "events": [{"at_s": a, "ms": 1e3 * d, "frozen": who} for a, d, who in kept],
         "events_not_listed": clock.stall_count - len(kept),
         "warning": warning,
     }
@@ -639,8 +656,8 @@ def host_stall_lines(summary: dict[str, Any]) -> list[str]:
     if hs and hs["count"]:
         more = f" ({hs['count']} stalls, {hs['total_ms']:.0f} ms in all)" if hs["count"] > 1 else ""
         lines.append(
-            f"  host stalled {hs['longest_ms']:.0f} ms at t = {hs['longest_at_s']:.1f} s — "
-            f"simulated time paused{more}"
+            f"  host stalled {hs['longest_ms']:.0f} ms at t = {hs['longest_at_s']:.1f} s "
+            f"({hs['longest_frozen']}) — simulated time paused{more}"
         )
         if hs["warning"]:
             lines.append(f"  warning: {hs['warning']}")

@@ -186,28 +186,34 @@ class SimTimeClock:
         """Simulated time [ns] as read by view ``p``."""
         with self._lock:
             raw = self._raw_ns()
-            thr = self.stall_threshold_ns
+            sim = self._advance(raw)
             last = self._last_raw
             live = self._live
-            if raw > self._raw_acc:
-                # Between the previous reading (by anyone) and this one nobody read, so
-                # simulated time runs until the first live view has been silent for thr.
-                horizon = raw
-                for q in range(len(last)):
-                    if live[q] and last[q] + thr < horizon:
-                        horizon = last[q] + thr
-                if horizon > self._raw_acc:
-                    self._sim_acc += horizon - self._raw_acc
-                self._raw_acc = raw
-            sim = self._sim_acc
             if live[p]:
-                if raw - last[p] > thr:  # this thread was frozen since its last reading
+                if raw - last[p] > self.stall_threshold_ns:  # frozen since its last reading
                     self._record(p, last[p], raw, self._last_sim[p])
             else:
                 live[p] = True  # joins now
             last[p] = raw
             self._last_sim[p] = sim
             return sim
+
+    def _advance(self, raw: int) -> int:
+        """Account simulated time up to ``raw`` (lock held); the simulated time then."""
+        if raw > self._raw_acc:
+            # Between the previous reading (by anyone) and this one nobody read, so
+            # simulated time runs until the first live view has been silent for thr.
+            thr = self.stall_threshold_ns
+            last = self._last_raw
+            live = self._live
+            horizon = raw
+            for q in range(len(last)):
+                if live[q] and last[q] + thr < horizon:
+                    horizon = last[q] + thr
+            if horizon > self._raw_acc:
+                self._sim_acc += horizon - self._raw_acc
+            self._raw_acc = raw
+        return self._sim_acc
 
     def _leave(self, p: int) -> None:
         self._read(p)  # its time up to now counts; then it no longer holds time back
@@ -248,9 +254,15 @@ class SimTimeClock:
             self.longest_stall_at_ns = self._cur_at
 
     def begin(self) -> None:
-        """Start of the run: forget stalls so far (the set-up's); time stalls from here."""
+        """Start of the run: forget the set-up (its stalls, e.g. the RT set-up's garbage
+        collection holding the GIL, and the threads' silence so far); time stalls from here."""
         with self._lock:
-            self.start_ns = self._sim_acc
+            raw = self._raw_ns()
+            sim = self._advance(raw)
+            for q in range(len(self._live)):
+                self._last_raw[q] = raw
+                self._last_sim[q] = sim
+            self.start_ns = sim
             self.stall_count = self.stall_total_ns = 0
             self.longest_stall_ns = self.longest_stall_at_ns = 0
             self._cur_index = -1

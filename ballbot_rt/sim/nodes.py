@@ -116,8 +116,9 @@ class SimulatedRobot:
     """IMU + x/y drive nodes of the ballbot, simulated on ``bus``.
 
     ``lockstep=True``: simulated time advances exactly one control period per SYNC
-    (deterministic, bit for bit). ``lockstep=False``: the plant follows the monotonic
-    clock (``clock``) from the first SYNC, integrating in the same fixed sub-steps.
+    (deterministic, bit for bit). ``lockstep=False``: the plant follows ``clock`` [s]
+    from the first SYNC, integrating in the same fixed sub-steps — the monotonic clock in
+    its own process, the shared simulated time (``SimTimeClock`` view) in-process.
     ``faults``: :class:`~.faults.Fault` objects or CLI strings (``"drop@2:rate=0.1"``),
     applied in addition to ``cfg.sim.faults``. ``seed`` overrides ``cfg.sim.seed``.
     """

@@ -1,12 +1,16 @@
-"""Real-time mode: the simulator runs on its own thread (its own clock), the controller
-keeps absolute deadlines on the monotonic clock — like on the robot, in one process.
+"""Real-time mode: the simulator runs on its own thread, the controller keeps absolute
+deadlines — like on the robot, in one process, on simulated time that stops while the host
+freezes the process (issue 14).
 
-No wall-clock assertions (timing is measured by tools/bench_loop.py); this checks that the
-run completes without FAULT and that the real-time bookkeeping is consistent.
+No wall-clock assertions (timing is measured by tools/bench_loop.py and tools/soak_sim.py);
+this checks that the run completes without FAULT, through a whole-process freeze, and that
+the real-time bookkeeping is consistent.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import gc
 import json
 import os
@@ -21,59 +25,64 @@ from ballbot_rt.config import HwConfig, config_to_dict
 from ballbot_rt.planner.planfile import Plan
 from ballbot_rt.runtime.loop import RunSpec
 from ballbot_rt.runtime.rtsetup import RtOptions
-from ballbot_rt.runtime.session import SessionOptions, run_session
+from ballbot_rt.runtime.session import SIM_INPROCESS, SessionOptions, host_stall_lines, run_session
 from ballbot_rt.runtime.states import State
 from ballbot_rt.runtime.telemetry import load_telemetry
 
-#: A whole-process pause of the host (seen on this 2-vCPU VM every ~10 runs: 50–70 ms in
-#: which neither the loop nor the simulator thread runs) trips the simulated drives'
-#: 50 ms watchdog — correctly: a real drive would stop too. Such a run may be repeated,
-#: but only when its telemetry proves the pause; any other FAULT fails at once.
-ATTEMPTS = 3
-TIMING_REASONS = ("drive_fault: drive_x reports watchdog", "drive_fault: drive_y reports watchdog",
-                  "sensor_timeout", "overrun_in_a_row", "overrun_rate")  # fmt: skip
+FREEZE_AT_S = 6.0  # wall time after the start: mid-TRACK of 1m_diag
+FREEZE_MS = 200
+
+# A libc call through ctypes.PyDLL keeps the GIL: while it sleeps no Python thread of this
+# process runs — the loop and the simulator thread are frozen at once, as by the host.
+_LIBC = ctypes.PyDLL(ctypes.util.find_library("c"))
 
 
-def _host_pause_ms(res) -> float:
-    a = res.telemetry.arrays()
-    return float(max(a["lateness_ns"].max(), a["collect_ns"].max())) / 1e6
+def freeze_whole_process(ms: float) -> None:
+    """Freeze every Python thread of this process for ``ms`` (holding the GIL)."""
+    _LIBC.usleep(int(ms * 1000))
 
 
-def _run_real_time(hw: HwConfig, plan_1m: Plan, log_dir: Path):
-    return run_session(
-        SessionOptions(
-            cfg=hw,
-            spec=RunSpec(plan=plan_1m, lockstep=False, hold_s=1.0),
-            plan_path="plans/1m_diag.npz",
-            sim=True,
-            log_dir=log_dir,
-            install_signal_handlers=False,
-            # as `run --sim`: SCHED_FIFO where permitted (warns and goes on if refused), the
-            # garbage collector frozen and off for the run (a full collection of this test
-            # process's heap pauses for tens of ms: longer than the drive watchdog), no
-            # mlockall
-            rt=RtOptions(priority=50, lock_memory=False, gc_freeze=True),
+@pytest.mark.slow
+def test_real_time_sim_completes_1m_diag_through_a_host_freeze(
+    hw: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    """A 200 ms whole-process freeze mid-run (four times the drives' watchdog): simulated
+    time stops with it, the run completes within today's tolerances, and the stall is in
+    the summary as a host stall — with the warning that a robot would have faulted."""
+    freezer = threading.Timer(FREEZE_AT_S, freeze_whole_process, args=(FREEZE_MS,))
+    freezer.start()
+    try:
+        res = run_session(
+            SessionOptions(
+                cfg=hw,
+                spec=RunSpec(plan=plan_1m, lockstep=False, hold_s=1.0),
+                plan_path="plans/1m_diag.npz",
+                sim=True,
+                log_dir=tmp_path,
+                install_signal_handlers=False,
+                # as `run --sim`: SCHED_FIFO where permitted (warns and goes on if refused),
+                # the garbage collector frozen and off for the run, no mlockall
+                rt=RtOptions(priority=50, lock_memory=False, gc_freeze=True),
+            )
         )
-    )
-
-
-def test_real_time_sim_completes_1m_diag(hw: HwConfig, plan_1m: Plan, tmp_path: Path) -> None:
-    for attempt in range(ATTEMPTS):
-        res = _run_real_time(hw, plan_1m, tmp_path / f"attempt{attempt}")
-        if res.exit_code == 0:
-            break
-        fault = res.summary["fault"]
-        pause_ms = _host_pause_ms(res)
-        # only a proven host pause longer than the watchdog / stall budget excuses a FAULT
-        assert fault["reason"].startswith(TIMING_REASONS), fault
-        assert pause_ms > 1e3 * hw.drive.watchdog_s * 0.8 or "overrun" in fault["reason"], (
-            f"timing FAULT without a host pause (longest stall {pause_ms:.1f} ms): {fault}"
-        )
-    else:
-        pytest.fail(f"{ATTEMPTS} real-time runs in a row hit host pauses; last: {fault}")
+    finally:
+        freezer.cancel()
+        freezer.join()
     s = res.summary
     assert res.exit_code == 0, s["fault"]
     assert s["end"] == "completed" and not s["lockstep"]
+    assert s["final_position_error_m"] <= 0.01
+    assert s["max_tracking_error_m"] <= 0.03
+    # the freeze: one event in which both threads were frozen, at the time it happened
+    hs = s["host_stalls"]
+    assert hs["count"] >= 1 and hs["longest_frozen"] == "whole process"
+    assert hs["longest_ms"] >= FREEZE_MS
+    assert 1.0 < hs["longest_at_s"] < s["duration_s"]
+    assert "would have faulted on hardware" in hs["warning"]
+    assert any(e["ms"] == hs["longest_ms"] for e in hs["events"])
+    lines = "\n".join(host_stall_lines(s))
+    assert "host stalled" in lines and "simulated time paused" in lines and "warning" in lines
+    # what the loop saw of it: at most the clock's threshold of lateness (plus scheduling)
     a = res.telemetry.arrays()
     assert set(np.unique(a["state"])) >= {State.BALANCE, State.TRACK, State.HOLD, State.STOP}
     # deadlines are absolute: t is a multiple of the period; skipped periods explain the gaps
@@ -81,15 +90,19 @@ def test_real_time_sim_completes_1m_diag(hw: HwConfig, plan_1m: Plan, tmp_path: 
     steps = np.round(np.diff(a["t"]) / period).astype(int)
     assert np.allclose(np.diff(a["t"]), steps * period, atol=1e-9)
     assert np.array_equal(steps - 1, a["skipped_periods"][:-1])
-    assert np.all(a["lateness_ns"] >= 0) and np.all(a["compute_ns"] > 0)
+    # (on simulated time: a cycle whose compute spans a stopped clock measures 0)
+    assert np.all(a["lateness_ns"] >= 0) and np.all(a["compute_ns"] >= 0)
+    assert np.median(a["compute_ns"]) > 0
     assert s["timing_us"]["compute"]["p50"] is not None
     assert s["frames"]["logged"] >= 7 * s["cycles"]  # SYNC + 4 answers + 2 commands per cycle
-    assert s["max_tracking_error_m"] <= 0.03
     assert {st["name"]: st["ok"] for st in s["rt_setup"]}["gc"]
     assert gc.isenabled()  # restored after the run
-    # --sim gives the Python simulator thread 80 % of the period to answer (it is slower
-    # than the robot's nodes); everything else is the committed configuration
-    assert s["config"]["safety"]["sensor_deadline_fraction"] == 0.8
+    # --sim's widened budgets are the named profile, recorded; config is the YAML's own
+    prof = s["safety_profile"]
+    assert prof == SIM_INPROCESS.record(hw) and prof["name"] == "sim-inprocess"
+    assert prof["effective"]["sensor_deadline_fraction"] == 0.8
+    assert prof["yaml"]["sensor_deadline_fraction"] == hw.safety.sensor_deadline_fraction
+    assert s["config"]["safety"] == config_to_dict(hw.safety)
     assert s["config"]["control"] == config_to_dict(hw.control)
 
 

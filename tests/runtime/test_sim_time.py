@@ -7,6 +7,7 @@ threshold, and the stall is recorded with who was frozen.
 
 from __future__ import annotations
 
+import io
 import itertools
 import sys
 import threading
@@ -17,6 +18,8 @@ import pytest
 
 from ballbot_rt.config import HwConfig, config_to_dict
 from ballbot_rt.runtime.loop import SimTimeClock
+from ballbot_rt.runtime.session import _StatusLine, host_stall_lines, host_stalls_summary
+from ballbot_rt.runtime.telemetry import Telemetry
 from ballbot_rt.sim.nodes import SimulatedRobot
 
 from .conftest import session
@@ -256,3 +259,34 @@ def test_lockstep_has_no_profile_and_no_host_stalls(hw: HwConfig, tmp_path: Path
     s = session(hw, tmp_path, balance_duration_s=0.5).summary
     assert s["safety_profile"] is None and s["host_stalls"] is None
     assert s["config"]["safety"] == config_to_dict(hw.safety)
+
+
+def test_status_line_and_summary_report_the_stall(hw: HwConfig) -> None:
+    raw = FakeRaw()
+    clock = make_clock(raw)
+    loop, sim = clock.view("loop"), clock.view("sim")
+    loop.now_ns()
+    sim.now_ns()
+    clock.begin()
+    raw.t_ns += 107 * MS  # the whole process frozen for 107 ms, right at the start
+    loop.now_ns()
+    sim.now_ns()
+    tel = Telemetry(4)
+    tel.n = 1
+    out = io.StringIO()
+    _StatusLine(out, tel, clock)._print()
+    assert "host stalled 107 ms at t = 0.0 s — simulated time paused (1×)" in out.getvalue()
+    hs = host_stalls_summary(clock, hw)
+    assert hs["count"] == 1 and hs["longest_ms"] == pytest.approx(107.0)
+    assert hs["longest_frozen"] == "whole process"
+    assert hs["events"] == [{"at_s": 0.0, "ms": pytest.approx(107.0), "frozen": "whole process"}]
+    assert "would have faulted on hardware" in hs["warning"]  # > drive.watchdog_s (50 ms)
+    lines = host_stall_lines({"host_stalls": hs, "safety_profile": None})
+    assert lines[0] == "  host stalled 107 ms at t = 0.0 s (whole process) — simulated time paused"
+    assert lines[1].startswith("  warning: would have faulted on hardware")
+    # a stall shorter than the drives' watchdog is reported without the warning
+    raw.t_ns += 30 * MS
+    loop.now_ns()
+    sim.now_ns()
+    clock.longest_stall_ns = 30 * MS  # as if the 107 ms one had not happened
+    assert host_stalls_summary(clock, hw)["warning"] is None

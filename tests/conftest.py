@@ -7,8 +7,15 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from ballbot_rt.config import HwConfig, load_config
+
+# Property tests are reproducible: the same examples on every run and machine (a CI run
+# cannot fail on an input no developer ever saw). BALLBOT_HYPOTHESIS=explore draws anew.
+settings.register_profile("repro", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("explore", deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("BALLBOT_HYPOTHESIS", "repro"))
 
 REPO = Path(__file__).resolve().parent.parent
 HW_YAML = REPO / "hw_config" / "ballbot.yaml"

@@ -6,14 +6,25 @@ trust the values. Unknown keys, missing keys, wrong types and out-of-range value
 expected.
 
 A field's bounds live in its metadata: ``ge``/``gt``/``le``/``lt`` numeric bounds,
-``choices`` for strings. Defaults exist only where a missing key has an obvious meaning
-(optional features); the robot's physical parameters and limits must be stated.
+``choices`` for strings, ``items`` for the bounds of a list's numbers, ``window_ms`` for a
+count of control cycles whose duration at ``control.rate_hz`` is bounded. Defaults exist
+only where a missing key has an obvious meaning (optional features); the robot's physical
+parameters and limits must be stated.
+
+Refused before any value is looked at (README "What is refused and why"): anything but a
+regular file, files over :data:`MAX_CONFIG_BYTES`, non-UTF-8 or binary text, duplicate
+keys, keys that are not strings, merge keys, more than :data:`MAX_YAML_DEPTH` levels of
+nesting, more than :data:`MAX_YAML_NODES` nodes once aliases are expanded (alias bombs).
+After the schema: every number finite, cross-field limits, the worst-case bus load
+(≤ 70 %) and the closed loop of the design model (stable, one-cycle delay).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import types
 import typing
 from dataclasses import dataclass, field
@@ -22,10 +33,20 @@ from typing import Any
 
 import yaml
 
-from .errors import ConfigError
+from .errors import BallbotError, ConfigError
 from .model import ModelParams
 
 DEFAULT_HW_CONFIG = Path(__file__).resolve().parent.parent / "hw_config" / "ballbot.yaml"
+MAX_RATE_HZ = 5000.0  # control.rate_hz (and a plan's rate) at most
+MAX_CONFIG_BYTES = 256 * 1024  # ballbot.yaml is ~5 KB; read no more than this
+MAX_YAML_DEPTH = 16  # the schema nests 4 deep (sim.faults[i].args.x)
+MAX_YAML_NODES = 20_000  # nodes after alias expansion (the schema has ~150)
+# Longest a cycle-counted safety window (sensor timeout, stale counters, overruns in a row)
+# may last: the upright robot diverges with a time constant of ~0.35 s (λ ≈ 2.9 1/s), so a
+# blind or late controller must give up well within it.
+MAX_SAFETY_WINDOW_MS = 100.0
+MAX_HEARTBEAT_TIMEOUT_MS = 1000.0  # a node silent this long is gone
+MAX_DRIVE_WATCHDOG_MS = 100.0  # the drives coast at most this long without commands
 
 
 def _f(*, default: Any = dataclasses.MISSING, **bounds: Any) -> Any:
@@ -43,7 +64,8 @@ class Limits:
 
     max_tilt_deg: float = _f(gt=0.0, le=30.0)  # planner's tilt limit
     max_current_a: float = _f(gt=0.0, le=200.0)  # drive current limit, per axis
-    torque_per_amp_nm: float = _f(gt=0.0)  # ball–body torque per motor ampere (gearing incl.)
+    # ball–body torque per motor ampere (gearing incl.); ≤ 100 N·m/A: any real drive train
+    torque_per_amp_nm: float = _f(gt=0.0, le=100.0)
     max_speed_mps: float = _f(gt=0.0, le=10.0)  # planner's floor-speed limit
 
     @property
@@ -53,10 +75,13 @@ class Limits:
 
 @dataclass(frozen=True, kw_only=True)
 class PidGains:
-    kp: float = _f()
-    ki: float = _f(default=0.0)
-    kd: float = _f(default=0.0)
-    integral_limit: float = _f(default=math.inf, ge=0.0)  # anti-windup clamp on the I-term output
+    # Signs: the cascade's convention makes every gain ≥ 0 (a negative one is positive
+    # feedback); the closed-loop check at load catches the unstable magnitudes.
+    kp: float = _f(ge=0.0)
+    ki: float = _f(default=0.0, ge=0.0)
+    kd: float = _f(default=0.0, ge=0.0)
+    # anti-windup clamp on the I-term output; omit the key for no clamp (YAML must be finite)
+    integral_limit: float = _f(default=math.inf, ge=0.0)
     derivative_filter_hz: float = _f(
         default=0.0, ge=0.0
     )  # 0 = unfiltered (derivative on measurement)
@@ -66,18 +91,18 @@ class PidGains:
 
 @dataclass(frozen=True, kw_only=True)
 class ControlConfig:
-    rate_hz: float = _f(gt=0.0, le=5000.0)
+    rate_hz: float = _f(ge=10.0, le=MAX_RATE_HZ)
     balance: PidGains = _f()  # inner loop: e = ℓ sin φ_d − ℓ sin φ → torque [N·m per m]
     tracking: PidGains = _f()  # outer loop: θ_p − θ → φ_c [rad per rad]
     phi_c_limit_deg: float = _f(gt=0.0, le=20.0)  # saturation of φ_c (Eq. 15)
-    current_slew_a_per_s: float = _f(gt=0.0)  # rate limit on the current command
+    current_slew_a_per_s: float = _f(gt=0.0, le=1e6)  # rate limit on the current command
     feedforward: bool = _f(default=False)  # add the plan's τ_ff (Eq. 14)
     current_headroom: float = _f(default=0.8, gt=0.0, le=1.0)  # fraction of max_current_a used
     # Coulomb friction compensation (control/laws.py): estimate D̂_c [N·m], 0 = off; uses
     # sgn(θ̇) above the speed, the feedback torque's sign (ramped over the torque) near rest.
-    friction_comp_nm: float = _f(default=0.0, ge=0.0)
-    friction_comp_speed_radps: float = _f(default=0.05, gt=0.0)
-    friction_comp_torque_nm: float = _f(default=1.0, gt=0.0)
+    friction_comp_nm: float = _f(default=0.0, ge=0.0, le=100.0)
+    friction_comp_speed_radps: float = _f(default=0.05, gt=0.0, le=10.0)
+    friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
 
     @property
     def period_s(self) -> float:
@@ -86,38 +111,41 @@ class ControlConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
-    tilt_limit_deg: float = _f(gt=0.0, le=45.0)
-    tilt_rate_limit_dps: float = _f(gt=0.0)
+    # Every threshold is finite and physically bounded: a limit the sensors cannot report
+    # or a window longer than the robot takes to fall switches the check off.
+    tilt_limit_deg: float = _f(gt=0.0, le=45.0)  # and ≤ sensor_max_angle_deg
+    tilt_rate_limit_dps: float = _f(gt=0.0)  # ≤ sensor_max_rate_dps
     sensor_deadline_fraction: float = _f(default=0.5, gt=0.0, lt=1.0)  # of the period
-    sensor_timeout_cycles: int = _f(ge=1)  # consecutive cycles without a valid frame
-    stale_limit_cycles: int = _f(ge=1)  # consecutive repeated/old counters
-    crc_error_budget: int = _f(ge=0)  # CRC errors tolerated per second
-    heartbeat_timeout_s: float = _f(gt=0.0)
-    overrun_in_a_row: int = _f(ge=1)
-    overrun_per_second: int = _f(ge=1)
-    max_tracking_error_m: float = _f(gt=0.0)  # plan/model mismatch
-    arm_upright_deg: float = _f(gt=0.0)  # arming window around upright
-    arm_hold_s: float = _f(ge=0.0)  # how long upright before ARMED → BALANCE
-    arm_timeout_s: float = _f(gt=0.0)  # give up arming after this
-    stop_ramp_s: float = _f(default=0.2, gt=0.0)  # STOP ramps current to 0 over this
+    # consecutive cycles without a valid frame; cycle windows last ≤ MAX_SAFETY_WINDOW_MS
+    sensor_timeout_cycles: int = _f(ge=1, window_ms=MAX_SAFETY_WINDOW_MS)
+    stale_limit_cycles: int = _f(ge=1, window_ms=MAX_SAFETY_WINDOW_MS)  # repeated/old counters
+    crc_error_budget: int = _f(ge=0, le=1000)  # CRC errors tolerated per second
+    heartbeat_timeout_s: float = _f(gt=0.0, le=MAX_HEARTBEAT_TIMEOUT_MS / 1000.0)
+    overrun_in_a_row: int = _f(ge=1, window_ms=MAX_SAFETY_WINDOW_MS)
+    overrun_per_second: int = _f(ge=1)  # ≤ 10 % of control.rate_hz
+    max_tracking_error_m: float = _f(gt=0.0, le=1.0)  # plan/model mismatch
+    arm_upright_deg: float = _f(gt=0.0)  # arming window around upright, < tilt_limit_deg
+    arm_hold_s: float = _f(ge=0.0)  # how long upright before ARMED → BALANCE, < arm_timeout_s
+    arm_timeout_s: float = _f(gt=0.0, le=600.0)  # give up arming after this
+    stop_ramp_s: float = _f(default=0.2, gt=0.0, le=2.0)  # STOP ramps current to 0 over this
     # Plausible sensor ranges: beyond them a value is a broken sensor, not a state of the robot
     # (kept inside the wire ranges of ballbot.dbc, ±32.767°, ±327.67 °/s, ±32.767 rad/s).
-    sensor_max_angle_deg: float = _f(default=32.0, gt=0.0)
-    sensor_max_rate_dps: float = _f(default=300.0, gt=0.0)
-    sensor_max_ball_speed_radps: float = _f(default=30.0, gt=0.0)
+    sensor_max_angle_deg: float = _f(default=32.0, gt=0.0, le=32.767)
+    sensor_max_rate_dps: float = _f(default=300.0, gt=0.0, le=327.67)
+    sensor_max_ball_speed_radps: float = _f(default=30.0, gt=0.0, le=32.767)
 
 
 @dataclass(frozen=True, kw_only=True)
 class CanConfig:
     interface: str = _f(choices=("socketcan", "virtual"))
     channel: str = _f()
-    bitrate: int = _f(default=1_000_000, gt=0, le=1_000_000)
+    bitrate: int = _f(default=1_000_000, ge=10_000, le=1_000_000)  # + the bus-load check
     receive_own_messages: bool = _f(default=False)
     use_can_rc: bool = _f(default=False)  # honour the user's can.rc (else ignore_config=True)
     dbc: str = _f(default="ballbot.dbc")  # relative to the YAML file
     nodes: dict[str, int] = _f()  # node name → node id (1..15)
     ids: dict[str, int] = _f()  # message name → 11-bit CAN ID
-    heartbeat_period_s: float = _f(default=0.1, gt=0.0)
+    heartbeat_period_s: float = _f(default=0.1, ge=0.001, le=1.0)  # < safety.heartbeat_timeout_s
     max_delta_counter: int = _f(
         default=2, ge=1, le=14
     )  # E2E: > this lost in between = wrong sequence
@@ -129,33 +157,35 @@ class CanConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class DriveConfig:
-    encoder_counts_per_rev: int = _f(gt=0)  # of the ball, after gearing
-    watchdog_s: float = _f(gt=0.0)  # drive disables itself after this without valid commands
-    current_lag_s: float = _f(default=0.0, ge=0.0)  # first-order lag of the current loop
+    encoder_counts_per_rev: int = _f(gt=0, le=1 << 30)  # of the ball, after gearing
+    # drive disables itself after this without valid commands
+    watchdog_s: float = _f(gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
+    current_lag_s: float = _f(default=0.0, ge=0.0, le=0.1)  # first-order lag of the current loop
 
 
 @dataclass(frozen=True, kw_only=True)
 class FaultSpec:
     kind: str = _f()
-    at_s: float = _f(default=0.0, ge=0.0)
+    at_s: float = _f(default=0.0, ge=0.0, le=86400.0)
     args: dict[str, Any] = _f(default={})
 
 
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
-    substeps: int = _f(default=4, ge=1)  # integrator sub-steps per control period
-    seed: int = _f(default=0, ge=0)
+    substeps: int = _f(default=4, ge=1, le=1000)  # integrator sub-steps per control period
+    seed: int = _f(default=0, ge=0, le=2**63 - 1)
     friction: bool = _f(default=True)
-    coulomb_smoothing_radps: float = _f(default=1e-3, gt=0.0)
-    imu_noise_deg: float = _f(default=0.0, ge=0.0)
-    imu_rate_noise_dps: float = _f(default=0.0, ge=0.0)
-    imu_bias_deg: float = _f(default=0.0)
-    imu_latency_cycles: int = _f(default=0, ge=0)
-    mass_scale: float = _f(default=1.0, gt=0.0)
-    inertia_scale: float = _f(default=1.0, gt=0.0)
-    friction_scale: float = _f(default=1.0, ge=0.0)
+    coulomb_smoothing_radps: float = _f(default=1e-3, gt=0.0, le=10.0)
+    imu_noise_deg: float = _f(default=0.0, ge=0.0, le=10.0)
+    imu_rate_noise_dps: float = _f(default=0.0, ge=0.0, le=100.0)
+    imu_bias_deg: float = _f(default=0.0, ge=-10.0, le=10.0)
+    imu_latency_cycles: int = _f(default=0, ge=0, le=1000)  # a buffer of this many samples
+    mass_scale: float = _f(default=1.0, gt=0.0, le=10.0)
+    inertia_scale: float = _f(default=1.0, gt=0.0, le=10.0)
+    friction_scale: float = _f(default=1.0, ge=0.0, le=10.0)
     fall_tilt_deg: float = _f(default=30.0, gt=0.0, le=90.0)
-    initial_tilt_deg: list[float] = _f(default=[0.0, 0.0])  # (x, y) body angles at start
+    # (x, y) body angles at start
+    initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
     faults: list[FaultSpec] = _f(default=[])
 
 
@@ -177,16 +207,17 @@ class HwConfig:
 
 # ModelParams is a plain frozen dataclass in model.py (kept free of YAML concerns); its
 # fields are all required, physical and positive except the friction coefficients.
-_MODEL_BOUNDS: dict[str, dict[str, float]] = {
-    "m_body_kg": {"gt": 0.0},
-    "m_ball_kg": {"gt": 0.0},
-    "r_ball_m": {"gt": 0.0},
-    "l_com_m": {"gt": 0.0},
-    "i_body_kgm2": {"gt": 0.0},
-    "i_ball_kgm2": {"gt": 0.0},
-    "d_coulomb_nm": {"ge": 0.0},
-    "d_viscous_nms": {"ge": 0.0},
-    "g_mps2": {"gt": 0.0},
+# Upper bounds: generous for any ballbot, but they keep the linear model finite.
+MODEL_BOUNDS: dict[str, dict[str, float]] = {
+    "m_body_kg": {"gt": 0.0, "le": 1000.0},
+    "m_ball_kg": {"gt": 0.0, "le": 1000.0},
+    "r_ball_m": {"gt": 0.0, "le": 2.0},
+    "l_com_m": {"gt": 0.0, "le": 10.0},
+    "i_body_kgm2": {"gt": 0.0, "le": 10_000.0},
+    "i_ball_kgm2": {"gt": 0.0, "le": 10_000.0},
+    "d_coulomb_nm": {"ge": 0.0, "le": 1000.0},
+    "d_viscous_nms": {"ge": 0.0, "le": 1000.0},
+    "g_mps2": {"ge": 1.0, "le": 30.0},
 }
 
 
@@ -194,24 +225,155 @@ def load_config(path: str | Path | None = None) -> HwConfig:
     """Load and validate a hardware YAML file (default: ``hw_config/ballbot.yaml``)."""
     p = Path(path) if path is not None else DEFAULT_HW_CONFIG
     src = str(p)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(src, "", "file not found") from None
-    except OSError as exc:
-        raise ConfigError(src, "", f"cannot read ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f"line {mark.line + 1}" if mark is not None else "?"
-        raise ConfigError(src, "", f"not valid YAML ({at})") from None
+    text = _read_text(p, src)
+    data = _parse_yaml(text, src)
     if not isinstance(data, dict):
         raise ConfigError(src, "", "expected a mapping of sections at the top level")
     cfg = _build(HwConfig, data, src, "", skip={"source"})
     cfg = dataclasses.replace(cfg, source=str(p.resolve()))
     _cross_check(cfg)
+    _check_bus_load(cfg)
+    _check_closed_loop(cfg)
     return cfg
+
+
+def _read_text(p: Path, src: str) -> str:
+    """The file's text: a regular file, at most MAX_CONFIG_BYTES, UTF-8, no NUL bytes."""
+    try:
+        # O_NONBLOCK: opening a FIFO must not hang; the fstat below then refuses it.
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise ConfigError(src, "", "file not found") from None
+    except OSError as exc:
+        raise ConfigError(src, "", f"cannot read ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(src, "", "not a regular file")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(src, "", f"larger than {MAX_CONFIG_BYTES} bytes")
+        try:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(src, "", f"cannot read ({exc.strerror})") from None
+    if len(raw) > MAX_CONFIG_BYTES:  # grew since the fstat
+        raise ConfigError(src, "", f"larger than {MAX_CONFIG_BYTES} bytes")
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        raise ConfigError(src, "", f"binary data, not YAML text (NUL byte at offset {nul})")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(src, "", f"not UTF-8 text (byte offset {exc.start})") from None
+
+
+class _RefusedError(Exception):
+    """A structural problem found while composing the YAML (turned into a ConfigError)."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        super().__init__(problem)
+        self.key = key
+        self.problem = problem
+
+
+_STR_TAG = "tag:yaml.org,2002:str"
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that bounds the nesting depth while composing (before any recursion)."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                mark = self.peek_event().start_mark
+                raise _RefusedError(
+                    "", f"nested deeper than {MAX_YAML_DEPTH} levels (line {mark.line + 1})"
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _parse_yaml(text: str, src: str) -> Any:
+    """YAML → plain data, refusing duplicate/non-string/merge keys and alias bombs."""
+    loader = _StrictLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_tree(node)
+        return loader.construct_document(node)
+    except _RefusedError as exc:
+        raise ConfigError(src, exc.key, exc.problem) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f"line {mark.line + 1}" if mark is not None else "?"
+        problem = getattr(exc, "problem", None) or getattr(exc, "reason", None)
+        why = f": {problem}" if isinstance(problem, str) else ""
+        raise ConfigError(src, "", f"not valid YAML ({at}{why})") from None
+    except (ValueError, OverflowError, RecursionError) as exc:  # e.g. a 5000-digit integer
+        raise ConfigError(src, "", f"unreadable value ({type(exc).__name__})") from None
+    finally:
+        loader.dispose()
+
+
+def _check_tree(root: yaml.Node) -> None:
+    """Keys are unique strings; the tree, aliases expanded, has ≤ MAX_YAML_NODES nodes."""
+    sizes: dict[int, int] = {}  # id(node) → expanded node count (aliases share nodes)
+    active: set[int] = set()
+
+    def size(node: yaml.Node, path: str) -> int:
+        nid = id(node)
+        if nid in sizes:
+            return sizes[nid]
+        if nid in active:
+            raise _RefusedError(path, "recursive alias (a node that contains itself)")
+        active.add(nid)
+        total = 1
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[str, int] = {}
+            for k, v in node.value:
+                line = k.start_mark.line + 1
+                if isinstance(k, yaml.ScalarNode) and k.tag == _MERGE_TAG:
+                    raise _RefusedError(path, f"merge keys (<<) are not accepted (line {line})")
+                if not isinstance(k, yaml.ScalarNode) or k.tag != _STR_TAG:
+                    raise _RefusedError(
+                        path, f"keys must be strings, got {_node_text(k)} (line {line})"
+                    )
+                if k.value in seen:
+                    raise _RefusedError(
+                        _join(path, k.value),
+                        f"duplicate key (line {line}, first at line {seen[k.value]})",
+                    )
+                seen[k.value] = line
+                total += 1 + size(v, _join(path, k.value))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                total += size(v, f"{path}[{i}]")
+        if total > MAX_YAML_NODES:
+            raise _RefusedError(path, f"more than {MAX_YAML_NODES} nodes once aliases are expanded")
+        active.discard(nid)
+        sizes[nid] = total
+        return total
+
+    size(root, "")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _node_text(node: yaml.Node) -> str:
+    if isinstance(node, yaml.ScalarNode):
+        kind = node.tag.rsplit(":", 1)[-1]
+        return f"{kind} {node.value!r}" if node.value else kind
+    return type(node).__name__.removesuffix("Node").lower()
 
 
 def _cross_check(cfg: HwConfig) -> None:
@@ -234,6 +396,108 @@ def _cross_check(cfg: HwConfig) -> None:
         )
     if len(cfg.sim.initial_tilt_deg) != 2:
         raise ConfigError(src, "sim.initial_tilt_deg", "expected a list of 2 numbers [x, y]")
+    s = cfg.safety
+    # A threshold beyond what the sensors can report never trips.
+    for key, value, bound_key, bound in (
+        ("tilt_limit_deg", s.tilt_limit_deg, "sensor_max_angle_deg", s.sensor_max_angle_deg),
+        (
+            "tilt_rate_limit_dps",
+            s.tilt_rate_limit_dps,
+            "sensor_max_rate_dps",
+            s.sensor_max_rate_dps,
+        ),
+    ):
+        if value > bound:
+            raise ConfigError(
+                src, f"safety.{key}", f"{value:g} exceeds safety.{bound_key} = {bound:g}"
+            )
+    if s.arm_upright_deg >= s.tilt_limit_deg:
+        raise ConfigError(src, "safety.arm_upright_deg", "must be below safety.tilt_limit_deg")
+    if s.arm_hold_s >= s.arm_timeout_s:
+        raise ConfigError(src, "safety.arm_hold_s", "must be below safety.arm_timeout_s")
+    rate = cfg.control.rate_hz
+    if s.overrun_per_second > 0.1 * rate:
+        raise ConfigError(
+            src,
+            "safety.overrun_per_second",
+            f"expected ≤ 10 % of control.rate_hz ({0.1 * rate:g}), got {s.overrun_per_second}",
+        )
+    for f in dataclasses.fields(SafetyConfig):
+        window_ms = f.metadata.get("window_ms")
+        if window_ms is None:
+            continue
+        cycles = getattr(s, f.name)
+        if cycles * 1000.0 / rate > window_ms:
+            raise ConfigError(
+                src,
+                f"safety.{f.name}",
+                f"{cycles} cycles last {cycles * 1000.0 / rate:g} ms at control.rate_hz = "
+                f"{rate:g} Hz, more than {window_ms:g} ms",
+            )
+    if cfg.can.heartbeat_period_s >= s.heartbeat_timeout_s:
+        raise ConfigError(src, "can.heartbeat_period_s", "must be below safety.heartbeat_timeout_s")
+    if cfg.drive.watchdog_s <= cfg.control.period_s:
+        raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
+
+
+def _check_bus_load(cfg: HwConfig) -> None:
+    """Worst-case load of the DBC's cyclic traffic at control.rate_hz ≤ 70 % of can.bitrate."""
+    # Upward imports on purpose: the loader is the one edge where a file becomes a config,
+    # and the frame lengths are the DBC's (cantools, no scipy).
+    from .protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
+    from .protocol.codec import Codec
+
+    try:
+        codec = Codec.from_config(cfg)
+    except ConfigError:
+        raise
+    except BallbotError as exc:
+        raise ConfigError(cfg.source, "can.dbc", str(exc)) from None
+    cycle = [
+        mc.dlc for mc in codec if mc.send_type != "Event" and not mc.name.startswith("HEARTBEAT_")
+    ]
+    heartbeat_dlc = max(mc.dlc for mc in codec if mc.name.startswith("HEARTBEAT_"))
+    c = cfg.can
+    load = worst_case_bus_load(
+        cycle, cfg.control.rate_hz, c.bitrate, len(c.nodes), c.heartbeat_period_s, heartbeat_dlc
+    )
+    if not load <= MAX_WORST_CASE_LOAD:
+        raise ConfigError(
+            cfg.source,
+            "can.bitrate",
+            f"worst-case bus load {100.0 * load:.0f} % at control.rate_hz = "
+            f"{cfg.control.rate_hz:g} Hz and {c.bitrate} bit/s exceeds "
+            f"{100.0 * MAX_WORST_CASE_LOAD:.0f} %",
+        )
+
+
+def _check_closed_loop(cfg: HwConfig) -> None:
+    """The design model's discrete closed loop (one-cycle delay, drive lag) must be stable."""
+    # control.design imports scipy (matrix exponential of the ZOH): loaded here, on first
+    # use, so that importing the runtime does not; see the module docstring of design.py.
+    import numpy as np
+
+    from .control.design import cascade_controller, closed_loop_matrix, discrete_plant
+    from .control.laws import ControlParams
+
+    rate = cfg.control.rate_hz
+    with np.errstate(all="ignore"):
+        plant = discrete_plant(
+            cfg.model, rate, delay_cycles=1, current_lag_s=cfg.drive.current_lag_s
+        )
+        ctrl = cascade_controller(ControlParams.from_config(cfg))
+        m = closed_loop_matrix(plant, ctrl)
+    if not np.all(np.isfinite(m)):
+        raise ConfigError(cfg.source, "model", "the linearised model is not finite")
+    radius = float(np.max(np.abs(np.linalg.eigvals(m))))
+    if not radius < 1.0:
+        raise ConfigError(
+            cfg.source,
+            "control.balance",
+            f"closed loop unstable with control.balance/control.tracking gains at "
+            f"{rate:g} Hz with the one-cycle delay (largest |z| = {radius:.4f} ≥ 1; "
+            "tools/design_gains.py designs stable ones)",
+        )
 
 
 def _type_name(tp: Any) -> str:
@@ -250,7 +514,10 @@ def _check_value(tp: Any, value: Any, src: str, key: str, meta: dict[str, Any]) 
         (item_tp,) = typing.get_args(tp)
         if not isinstance(value, list):
             raise ConfigError(src, key, f"expected a list, got {type(value).__name__}")
-        return [_check_value(item_tp, v, src, f"{key}[{i}]", {}) for i, v in enumerate(value)]
+        item_meta = meta.get("items", {})
+        return [
+            _check_value(item_tp, v, src, f"{key}[{i}]", item_meta) for i, v in enumerate(value)
+        ]
     if origin is dict:
         _k_tp, v_tp = typing.get_args(tp)
         if not isinstance(value, dict):
@@ -258,25 +525,29 @@ def _check_value(tp: Any, value: Any, src: str, key: str, meta: dict[str, Any]) 
         out = {}
         for k, v in value.items():
             if not isinstance(k, str):
-                raise ConfigError(src, key, f"keys must be strings, got {k!r}")
-            out[k] = v if v_tp is Any else _check_value(v_tp, v, src, f"{key}.{k}", {})
+                raise ConfigError(src, key, f"keys must be strings, got {_show(k)}")
+            out[k] = _check_value(v_tp, v, src, f"{key}.{k}", {})
         return out
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(src, key, f"expected a number, got {value!r}")
-        value = float(value)
-        if math.isnan(value):
-            raise ConfigError(src, key, "expected a number, got NaN")
+            raise ConfigError(src, key, f"expected a number, got {_show(value)}")
+        try:
+            value = float(value)
+        except OverflowError:
+            value = math.inf
+        if not math.isfinite(value):  # .inf would switch a limit off; NaN compares false
+            raise ConfigError(src, key, f"expected a finite number, got {_show(value)}")
     elif tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(src, key, f"expected an integer, got {value!r}")
+            raise ConfigError(src, key, f"expected an integer, got {_show(value)}")
     elif tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(src, key, f"expected true or false, got {value!r}")
+            raise ConfigError(src, key, f"expected true or false, got {_show(value)}")
     elif tp is str:
         if not isinstance(value, str):
-            raise ConfigError(src, key, f"expected a string, got {value!r}")
+            raise ConfigError(src, key, f"expected a string, got {_show(value)}")
     elif tp is Any:
+        _check_plain(value, src, key)
         return value
     else:  # pragma: no cover - schema bug
         raise TypeError(f"unsupported config type {tp} at {key}")
@@ -284,9 +555,33 @@ def _check_value(tp: Any, value: Any, src: str, key: str, meta: dict[str, Any]) 
     return value
 
 
+def _show(value: Any, limit: int = 40) -> str:
+    """A value for an error message: its repr, one line, at most ``limit`` characters."""
+    if isinstance(value, int) and abs(value) >= 10**30:
+        return "a huge integer"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _check_plain(value: Any, src: str, key: str) -> None:
+    """Free-form values (fault args): plain YAML data, every number finite."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(src, key, f"expected a finite number, got {_show(value)}")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_plain(v, src, f"{key}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_plain(v, src, f"{key}[{i}]")
+    elif value is not None and not isinstance(value, (bool, int, float, str)):
+        raise ConfigError(src, key, f"expected plain data, got {type(value).__name__}")
+
+
 def _check_bounds(value: Any, src: str, key: str, meta: dict[str, Any]) -> None:
     if "choices" in meta and value not in meta["choices"]:
-        raise ConfigError(src, key, f"expected one of {', '.join(meta['choices'])}, got {value!r}")
+        raise ConfigError(
+            src, key, f"expected one of {', '.join(meta['choices'])}, got {_show(value)}"
+        )
     for op, test, word in (
         ("gt", lambda v, b: v > b, ">"),
         ("ge", lambda v, b: v >= b, "≥"),
@@ -294,7 +589,7 @@ def _check_bounds(value: Any, src: str, key: str, meta: dict[str, Any]) -> None:
         ("le", lambda v, b: v <= b, "≤"),
     ):
         if op in meta and not test(value, meta[op]):
-            raise ConfigError(src, key, f"expected a value {word} {meta[op]}, got {value!r}")
+            raise ConfigError(src, key, f"expected a value {word} {meta[op]:g}, got {_show(value)}")
 
 
 def _build(
@@ -319,7 +614,7 @@ def _build(
             continue
         meta = dict(f.metadata)
         if cls is ModelParams:
-            meta = _MODEL_BOUNDS.get(name, {})
+            meta = MODEL_BOUNDS.get(name, {})
         tp = hints[name]
         if isinstance(tp, types.UnionType):  # pragma: no cover - not used in the schema
             raise TypeError(f"union types unsupported at {key}")

@@ -40,6 +40,7 @@ import numpy as np
 from ..config import HwConfig, config_to_dict
 from ..errors import UsageError
 from ..protocol.bus import id_filters, open_bus
+from ..protocol.busload import bus_load_fraction, worst_case_bus_load
 from ..protocol.codec import Codec
 from ..protocol.constants import heartbeat_message
 from . import rtsetup
@@ -189,10 +190,15 @@ def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
         worst += b_worst
         frames.append({"name": name, "dlc": mc.dlc, "bits": b_nom, "bits_worst": b_worst})
     hb_per_s = len(cfg.can.nodes) / cfg.can.heartbeat_period_s
-    hb_bits = bits(codec[heartbeat_message("controller")].dlc)
     bitrate = cfg.can.bitrate
-    load_nom = (nom * rate + hb_per_s * hb_bits[0]) / bitrate
-    load_worst = (worst * rate + hb_per_s * hb_bits[1]) / bitrate
+    dlcs = [f["dlc"] for f in frames]
+    hb = (
+        len(cfg.can.nodes),
+        cfg.can.heartbeat_period_s,
+        codec[heartbeat_message("controller")].dlc,
+    )
+    load_nom = bus_load_fraction(dlcs, rate, bitrate, *hb, stuffed=False)
+    load_worst = worst_case_bus_load(dlcs, rate, bitrate, *hb)
     return {
         "rate_hz": rate,
         "bitrate": bitrate,

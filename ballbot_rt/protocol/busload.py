@@ -1,0 +1,53 @@
+"""CAN bus load of the cyclic schedule (DESIGN.md §4): the one home of the formula.
+
+Every per-cycle frame is sent once per control period, each node's heartbeat once per
+``heartbeat_period_s``; event frames (ESTOP) are not counted. Frame lengths come from
+:func:`~ballbot_rt.protocol.codec.frame_bits` (classic CAN, 11-bit ids, interframe space
+included; worst case: every stuff bit the CRC-protected part can hold).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from .codec import frame_bits
+
+MAX_WORST_CASE_LOAD = 0.70  # budget: a config whose worst-case load exceeds it is refused
+
+
+def bus_load_fraction(
+    cycle_dlcs: Iterable[int],
+    rate_hz: float,
+    bitrate: int,
+    heartbeat_count: int,
+    heartbeat_period_s: float,
+    heartbeat_dlc: int,
+    *,
+    stuffed: bool,
+) -> float:
+    """Fraction of ``bitrate`` used by the per-cycle frames at ``rate_hz`` plus heartbeats."""
+    per_cycle = sum(frame_bits(n, stuffed=stuffed) for n in cycle_dlcs)
+    heartbeats_per_s = heartbeat_count / heartbeat_period_s
+    return (per_cycle * rate_hz + heartbeats_per_s * frame_bits(heartbeat_dlc, stuffed=stuffed)) / (
+        bitrate
+    )
+
+
+def worst_case_bus_load(
+    cycle_dlcs: Iterable[int],
+    rate_hz: float,
+    bitrate: int,
+    heartbeat_count: int,
+    heartbeat_period_s: float,
+    heartbeat_dlc: int,
+) -> float:
+    """Worst-case (fully stuffed) bus load fraction; the config loader refuses > 70 %."""
+    return bus_load_fraction(
+        cycle_dlcs,
+        rate_hz,
+        bitrate,
+        heartbeat_count,
+        heartbeat_period_s,
+        heartbeat_dlc,
+        stuffed=True,
+    )

@@ -246,10 +246,11 @@ def _read_text(p: Path, src: str) -> str:
         raise ConfigError(src, "", "file not found") from None
     except OSError as exc:
         raise ConfigError(src, "", f"cannot read ({exc.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise ConfigError(src, "", "not a regular file")
     with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise ConfigError(src, "", "not a regular file")
         if st.st_size > MAX_CONFIG_BYTES:
             raise ConfigError(src, "", f"larger than {MAX_CONFIG_BYTES} bytes")
         try:
@@ -278,37 +279,41 @@ class _RefusedError(Exception):
 
 _STR_TAG = "tag:yaml.org,2002:str"
 _MERGE_TAG = "tag:yaml.org,2002:merge"
-
-
-class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that bounds the nesting depth while composing (before any recursion)."""
-
-    def __init__(self, stream: str) -> None:
-        super().__init__(stream)
-        self._depth = 0
-
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        self._depth += 1
-        try:
-            if self._depth > MAX_YAML_DEPTH:
-                mark = self.peek_event().start_mark
-                raise _RefusedError(
-                    "", f"nested deeper than {MAX_YAML_DEPTH} levels (line {mark.line + 1})"
-                )
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
+_INT_TAG = "tag:yaml.org,2002:int"
+MAX_INT_DIGITS = 40  # 2**63 has 19 digits; Python refuses to convert > 4300
+# libyaml when present (≈ 10× faster); both parsers produce events with an explicit state
+# stack, so the depth check of pass 1 runs before anything recurses.
+_YamlLoader: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 def _parse_yaml(text: str, src: str) -> Any:
-    """YAML → plain data, refusing duplicate/non-string/merge keys and alias bombs."""
-    loader = _StrictLoader(text)
+    """YAML → plain data, refusing duplicate/non-string/merge keys, deep nesting, bombs.
+
+    Pass 1 reads only the event stream and bounds the nesting depth; pass 2 composes the
+    node graph (aliases shared, not expanded), whose expanded size and keys are checked
+    before any Python object is constructed.
+    """
     try:
-        node = loader.get_single_node()
-        if node is None:
-            return None
-        _check_tree(node)
-        return loader.construct_document(node)
+        depth = 0
+        for event in yaml.parse(text, Loader=_YamlLoader):
+            if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_YAML_DEPTH:
+                    line = event.start_mark.line + 1
+                    raise _RefusedError(
+                        "", f"nested deeper than {MAX_YAML_DEPTH} levels (line {line})"
+                    )
+            elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+        loader = _YamlLoader(text)
+        try:
+            node = loader.get_single_node()
+            if node is None:
+                return None
+            _check_tree(node)
+            return loader.construct_document(node)
+        finally:
+            loader.dispose()
     except _RefusedError as exc:
         raise ConfigError(src, exc.key, exc.problem) from None
     except yaml.YAMLError as exc:
@@ -319,8 +324,6 @@ def _parse_yaml(text: str, src: str) -> Any:
         raise ConfigError(src, "", f"not valid YAML ({at}{why})") from None
     except (ValueError, OverflowError, RecursionError) as exc:  # e.g. a 5000-digit integer
         raise ConfigError(src, "", f"unreadable value ({type(exc).__name__})") from None
-    finally:
-        loader.dispose()
 
 
 def _check_tree(root: yaml.Node) -> None:
@@ -356,6 +359,8 @@ def _check_tree(root: yaml.Node) -> None:
         elif isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
                 total += size(v, f"{path}[{i}]")
+        elif node.tag == _INT_TAG and len(node.value) > MAX_INT_DIGITS:
+            raise _RefusedError(path, f"an integer of {len(node.value)} characters")
         if total > MAX_YAML_NODES:
             raise _RefusedError(path, f"more than {MAX_YAML_NODES} nodes once aliases are expanded")
         active.discard(nid)
@@ -440,6 +445,9 @@ def _cross_check(cfg: HwConfig) -> None:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
 
 
+_DLC_CACHE: dict[tuple[Any, ...], tuple[tuple[int, ...], int]] = {}
+
+
 def _check_bus_load(cfg: HwConfig) -> None:
     """Worst-case load of the DBC's cyclic traffic at control.rate_hz ≤ 70 % of can.bitrate."""
     # Upward imports on purpose: the loader is the one edge where a file becomes a config,
@@ -447,16 +455,38 @@ def _check_bus_load(cfg: HwConfig) -> None:
     from .protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
     from .protocol.codec import Codec
 
+    path = cfg.dbc_path
     try:
-        codec = Codec.from_config(cfg)
-    except ConfigError:
-        raise
-    except BallbotError as exc:
-        raise ConfigError(cfg.source, "can.dbc", str(exc)) from None
-    cycle = [
-        mc.dlc for mc in codec if mc.send_type != "Event" and not mc.name.startswith("HEARTBEAT_")
-    ]
-    heartbeat_dlc = max(mc.dlc for mc in codec if mc.name.startswith("HEARTBEAT_"))
+        st = path.stat()
+        key: tuple[Any, ...] | None = (
+            str(path.resolve()),
+            st.st_mtime_ns,
+            st.st_size,
+            tuple(sorted(cfg.can.ids.items())),
+        )
+    except OSError:
+        key = None  # Codec.from_config names the problem
+    cached = _DLC_CACHE.get(key) if key is not None else None
+    if cached is None:
+        try:
+            codec = Codec.from_config(cfg)
+        except ConfigError:
+            raise
+        except BallbotError as exc:
+            raise ConfigError(cfg.source, "can.dbc", str(exc)) from None
+        heartbeats = [mc.dlc for mc in codec if mc.name.startswith("HEARTBEAT_")]
+        cached = (
+            tuple(
+                mc.dlc
+                for mc in codec
+                if mc.send_type != "Event" and not mc.name.startswith("HEARTBEAT_")
+            ),
+            max(heartbeats, default=0),
+        )
+        if key is not None:
+            _DLC_CACHE.clear()  # one DBC at a time: the cache only saves re-parsing it
+            _DLC_CACHE[key] = cached
+    cycle, heartbeat_dlc = cached
     c = cfg.can
     load = worst_case_bus_load(
         cycle, cfg.control.rate_hz, c.bitrate, len(c.nodes), c.heartbeat_period_s, heartbeat_dlc
@@ -494,8 +524,8 @@ def _check_closed_loop(cfg: HwConfig) -> None:
         raise ConfigError(
             cfg.source,
             "control.balance",
-            f"closed loop unstable with control.balance/control.tracking gains at "
-            f"{rate:g} Hz with the one-cycle delay (largest |z| = {radius:.4f} ≥ 1; "
+            f"these control.balance/control.tracking gains do not stabilise the design "
+            f"model at {rate:g} Hz with the one-cycle delay (largest |z| = {radius:.4f} ≥ 1; "
             "tools/design_gains.py designs stable ones)",
         )
 

@@ -366,10 +366,11 @@ def load_plan(
         raise PlanError(f"{src}: file not found") from None
     except OSError as exc:
         raise PlanError(f"{src}: cannot read ({exc.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise PlanError(f"{src}: not a regular file")
     with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise PlanError(f"{src}: not a regular file")
         if st.st_size > MAX_PLAN_FILE_BYTES:
             raise PlanError(f"{src}: larger than {MAX_PLAN_FILE_BYTES} bytes")
         try:

@@ -36,11 +36,13 @@ from __future__ import annotations
 
 import io
 import json
+import lzma
 import math
 import os
 import stat
 import struct
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -70,6 +72,17 @@ FD_SAFETY = 2.0  # tolerance on the trapezoid residual, in units of its truncati
 FD_ROUNDOFF = 1e-12  # relative to max(1, max|x|)
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed timestamp: same plan → same bytes
 _NPY_MAGIC = b"\x93NUMPY"
+_READ_ERRORS = (
+    OSError,
+    EOFError,
+    zipfile.BadZipFile,
+    zlib.error,
+    lzma.LZMAError,
+    struct.error,
+    ValueError,
+    RuntimeError,  # zipfile: "File is encrypted" and friends
+    NotImplementedError,  # zipfile: unsupported compression method
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -379,14 +392,7 @@ def load_plan(
                 meta, arrays = _read_members(zf, src)
         except PlanError:
             raise
-        except (
-            OSError,
-            EOFError,
-            zipfile.BadZipFile,
-            ValueError,
-            RuntimeError,
-            NotImplementedError,
-        ) as exc:
+        except _READ_ERRORS as exc:  # damaged zip structure or compressed data
             raise PlanError(f"{src}: not a readable .npz plan file ({_short(exc)})") from None
     plan = Plan(meta=meta, **arrays)
     validate_plan(plan, src, rate_hz=rate_hz, limits=limits)
@@ -462,8 +468,9 @@ def _read_npy(
                 raise PlanError(f"{where}: unsupported .npy version {version}")
         except PlanError:
             raise
-        except (ValueError, EOFError, SyntaxError, TypeError) as exc:
-            raise PlanError(f"{where}: not a valid .npy header ({_short(exc)})") from None
+        except Exception as exc:  # numpy's header parser (ast, tokenize) on untrusted text;
+            # the header is at most 10 000 characters (read_array_header's max_header_size)
+            raise PlanError(f"{where}: not a valid .npy header ({type(exc).__name__})") from None
         header_end = fp.tell()
         if shape is None:  # meta: a 0-d unicode string
             if got_shape != () or dtype.kind != "U" or dtype.hasobject:

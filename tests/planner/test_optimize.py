@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from ballbot_rt.errors import PlanError
 from ballbot_rt.planner.optimize import Weights, plan_static
-from ballbot_rt.planner.planfile import check_limits
+from ballbot_rt.planner.planfile import check_limits, load_plan, save_plan
 
 from .helpers import reference_plan_ball
 
@@ -102,7 +102,7 @@ def test_goal_equals_start_is_an_error(hw) -> None:
         plan_static(hw, (1.0, 1.0), (1.0, 1.0))
 
 
-def test_nelder_mead_from_the_paper_start(hw) -> None:
+def test_nelder_mead_from_the_paper_start(hw, tmp_path) -> None:
     """§VII-A: 1 m from (0.35°, −0.35°, 15 s). The penalty (w1 = w2 = 1e3 on rad², and
     ode45's 1e-3 relative tolerance inside the objective) leaves millimetres, not 1e-9."""
     plan = plan_static(hw, (0.0, 0.0), (1.0, 0.0), method="nelder-mead")
@@ -113,6 +113,11 @@ def test_nelder_mead_from_the_paper_start(hw) -> None:
     assert e_pos < 0.01 and e_vel < 0.01
     assert 10.0 < plan.t_f_s < 30.0
     assert np.all(plan.phi[:, 1] == 0.0)  # the other plane does not move
+    # ends at ~mm/s, not 1e-9: still static and derivative-consistent for the loader
+    out = tmp_path / "nm.npz"
+    save_plan(plan, out)
+    again = load_plan(out, rate_hz=hw.control.rate_hz, limits=hw.limits)
+    assert np.array_equal(again.phi, plan.phi)
 
 
 def test_weights_trade_time_for_effort(hw) -> None:

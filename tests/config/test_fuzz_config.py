@@ -86,6 +86,7 @@ def workdir():
     shutil.rmtree(d)
 
 
+@pytest.mark.slow  # ~10 s of CPU (2000 examples); still run by plain `pytest -q`
 @settings(
     max_examples=2000,
     derandomize=True,

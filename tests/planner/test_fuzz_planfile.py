@@ -2,7 +2,7 @@
 
 Invariant: ``load_plan`` returns a plan or raises one one-line ``PlanError`` naming the
 file; never any other exception (hypothesis, derandomized, 2000 examples). The base is a
-short real plan (exact planner, 0.1 m) stored uncompressed, so each example is cheap.
+short real plan (exact planner, 1 cm in 2 s) stored uncompressed, so each example is cheap.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ KEYS = ("t", *COLUMNS)
 
 @pytest.fixture(scope="module")
 def base(hw, tmp_path_factory) -> dict:
-    plan = plan_static(hw, (0.0, 0.0), (0.05, 0.02), t_f_s=3.0)
+    plan = plan_static(hw, (0.0, 0.0), (0.01, 0.005), t_f_s=2.0)
     path = tmp_path_factory.mktemp("fuzz-plan") / "base.npz"
     save_plan(plan, path)
     members = {f"{k}.npy": _npy(v) for k, v in plan.arrays().items()}
@@ -167,6 +167,7 @@ def workdir():
     shutil.rmtree(d)
 
 
+@pytest.mark.slow  # ~10 s of CPU (2000 examples); still run by plain `pytest -q`
 @settings(
     max_examples=2000,
     derandomize=True,

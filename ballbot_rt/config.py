@@ -503,8 +503,8 @@ def _check_bus_load(cfg: HwConfig) -> None:
 
 def _check_closed_loop(cfg: HwConfig) -> None:
     """The design model's discrete closed loop (one-cycle delay, drive lag) must be stable."""
-    # control.design imports scipy (matrix exponential of the ZOH): loaded here, on first
-    # use, so that importing the runtime does not; see the module docstring of design.py.
+    # Upward import on purpose (the loader is the edge); design's plant and cascade are numpy
+    # only (scipy is imported inside its margin/LQR functions), so the runtime stays scipy-free.
     import numpy as np
 
     from .control.design import cascade_controller, closed_loop_matrix, discrete_plant

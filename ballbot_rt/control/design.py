@@ -82,8 +82,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.optimize as sopt
 
 from ..config import PidGains
 from ..model import ModelParams, linearize
@@ -211,7 +209,7 @@ def discrete_plant(
     big = np.zeros((nc + 1, nc + 1))
     big[:nc, :nc] = Ac
     big[:nc, nc:] = Bc
-    e = sla.expm(big * dt)
+    e = _expm(big * dt)
     Ad, Bd = e[:nc, :nc], e[:nc, nc:]
     d = delay_cycles
     n = nc + d
@@ -228,6 +226,27 @@ def discrete_plant(
     C = np.zeros((4, n))
     C[:, :4] = np.eye(4)
     return DiscretePlant(Af, Bf, C, dt, d, current_lag_s)
+
+
+def _expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential, numpy only: degree-18 Taylor polynomial with scaling and squaring.
+
+    The ZOH matrix here is small (≤ 6×6) with ‖M‖₁ of a few units; scaled to ‖M‖₁ ≤ ½ the
+    truncation error is < 0.5¹⁹/19! ≈ 2e-23, so the result matches scipy's Padé ``expm`` to
+    round-off (tests/control/test_design.py). numpy only: the config loader checks the
+    closed loop with it, and the runtime does not import scipy.
+    """
+    norm = float(np.linalg.norm(m, 1))
+    squarings = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    a = m / 2.0**squarings
+    term = np.eye(m.shape[0])
+    out = term.copy()
+    for k in range(1, 19):
+        term = term @ a / k
+        out = out + term
+    for _ in range(squarings):
+        out = out @ out
+    return out
 
 
 # --- discrete controller (the cascade, linearised) -------------------------------------
@@ -399,11 +418,15 @@ def _dc_gain(plant: DiscretePlant, ctrl: DiscreteController) -> float | None:
 
 
 def _refine(f, a: float, b: float) -> float:
+    import scipy.optimize as sopt  # design-time only: the runtime never needs scipy
+
     return float(sopt.brentq(f, a, b, xtol=1e-12, rtol=1e-12, maxiter=200))
 
 
 def loop_margins(plant: DiscretePlant, ctrl: DiscreteController, *, n_grid: int = 4000) -> Margins:
     """Gain (lower and upper), phase, delay and disk margins at the plant input."""
+    import scipy.optimize as sopt  # design-time only
+
     dt = plant.dt_s
     w_nyq = math.pi / dt
     w = np.concatenate([np.logspace(-3.0, math.log10(w_nyq), n_grid)[:-1], [w_nyq]])
@@ -670,6 +693,8 @@ def _structured_cost(
     M: np.ndarray,
 ) -> tuple[float, np.ndarray]:
     """J(F) = tr(P X0) for u = F M ξ and its exact gradient 2 (Bᵀ P A_cl + R F M) Λ Mᵀ."""
+    import scipy.linalg as sla  # design-time only
+
     Fm = F.reshape(1, -1)
     Acl = A + B @ Fm @ M
     if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1.0:
@@ -705,6 +730,9 @@ def design_lqr(
     3. Convert the pre-update integral s_k = T Σ_{i<k} θ_i used by the design model to the
        PID's post-update w_k = s_k + T θ_k: k_int = F_s, k_θ = F_θ − T F_s.
     """
+    import scipy.linalg as sla  # design-time only: the runtime never needs scipy
+    import scipy.optimize as sopt
+
     plants = [
         discrete_plant(m, rate_hz, delay_cycles=delay_cycles, current_lag_s=current_lag_s)
         for m in (model, *robust_models)

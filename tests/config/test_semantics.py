@@ -90,3 +90,19 @@ def test_the_stability_scan_covers_both_outcomes(hw: HwConfig) -> None:
         radii.append(spectral_radius(plant, cascade_controller(ControlParams.from_config(cfg))))
     assert radii[1] < 1.0 and radii[0] > 1.0 and radii[2] > 1.0
     assert np.all(np.isfinite(radii))
+
+
+def test_loading_a_config_does_not_import_scipy() -> None:
+    """The stability check runs on numpy only: ``ballbot-rt run`` starts without scipy."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from ballbot_rt.config import load_config; load_config(); "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('scipy', 'matplotlib')); "
+        "print(bad)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout
+    assert out.strip() == "[]", out

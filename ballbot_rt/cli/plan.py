@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import load_config
+from ..app.robot import load_robot_config
 from ..errors import PlanError, UsageError
 from ..fileio import write_bytes_atomic
 from .common import EXIT_OK, ArgumentParser, parse_xy, run_main
@@ -195,7 +195,7 @@ def _finish(plan: Any, args: argparse.Namespace, progress: _Progress) -> int:
 
 
 def _prepare(args: argparse.Namespace) -> Any:
-    cfg = load_config(args.hw)
+    cfg = load_robot_config(args.hw)
     _check_out(args.out, "--out")
     if args.plot:
         _check_out(args.plot, "--plot")

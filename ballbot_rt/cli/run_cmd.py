@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..config import load_config
+from ..app.robot import load_robot_config
 from ..errors import UsageError
 from .common import EXIT_FAULT, EXIT_OK
 
@@ -206,7 +206,7 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
     from ..runtime import rtsetup
     from ..runtime.loop import RunSpec
 
-    cfg = load_config(args.hw)
+    cfg = load_robot_config(args.hw)
     # --lockstep without --sim: the simulator is another process (``ballbot-rt sim
     # --lockstep`` over vcan); the loop then waits for each cycle's frames instead of polling.
     if args.sim and (args.interface or args.channel):
@@ -307,7 +307,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     from ..app.check import check_bus, format_check
 
-    cfg = load_config(args.hw)
+    cfg = load_robot_config(args.hw)
     if args.sim and (args.interface or args.channel):
         raise UsageError("--sim uses an in-process virtual bus: drop --interface/--channel")
     report = check_bus(

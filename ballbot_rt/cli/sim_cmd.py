@@ -19,7 +19,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from ..config import HwConfig, load_config
+from ..app.robot import load_robot_config
+from ..config import HwConfig
 from .common import EXIT_OK
 
 SIM_EPILOG = """\
@@ -167,7 +168,7 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
     from ..sim.faults import check_fault_targets, faults_from_config, parse_fault
     from ..sim.nodes import SimulatedRobot
 
-    cfg = load_config(args.hw)
+    cfg = load_robot_config(args.hw)
     faults = [parse_fault(text, cfg) for text in args.fault]
     codec = Codec.from_config(cfg)
     check_fault_targets((*faults_from_config(cfg), *faults), codec)  # all before the bus

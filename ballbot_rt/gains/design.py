@@ -82,16 +82,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.optimize as sopt
 
 from ..config import PidGains
+from ..control.discrete import (
+    DiscreteController,
+    DiscretePlant,
+    cascade_controller,
+    closed_loop_eigenvalues,
+    closed_loop_matrix,
+    discrete_plant,
+    spectral_radius,
+)
 from ..control.laws import ControlParams
-from ..model import ModelParams, linearize
-
-# State order of the physical plant (model.linearize) and of the controller's input y.
-STATE_NAMES = ("theta", "phi", "dtheta", "dphi")
-
+from ..model import ModelParams
 
 # --- state feedback <-> cascade ---------------------------------------------------------
 
@@ -163,176 +166,6 @@ def state_feedback_from_cascade(
 # --- discrete plant --------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class DiscretePlant:
-    """x_{k+1} = A x_k + B u_k, y_k = C x_k with y = [θ, φ, θ̇, φ̇] and u the commanded τ.
-
-    State: the four physical states, the drive's torque (if ``current_lag_s`` > 0), then the
-    delay line (oldest command first).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    dt_s: float
-    delay_cycles: int
-    current_lag_s: float
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-
-def discrete_plant(
-    model: ModelParams,
-    rate_hz: float,
-    *,
-    delay_cycles: int = 1,
-    current_lag_s: float = 0.0,
-    with_viscous: bool = True,
-) -> DiscretePlant:
-    """ZOH discretisation of ``model.linearize`` with a current lag and a command delay."""
-    if delay_cycles < 0:
-        raise ValueError("delay_cycles must be ≥ 0")
-    dt = 1.0 / rate_hz
-    A, B = linearize(model, with_viscous=with_viscous)
-    if current_lag_s > 0.0:
-        # τ̇_act = (τ_cmd − τ_act)/T_lag: a first-order current loop.
-        Ac = np.zeros((5, 5))
-        Ac[:4, :4] = A
-        Ac[:4, 4] = B[:, 0]
-        Ac[4, 4] = -1.0 / current_lag_s
-        Bc = np.zeros((5, 1))
-        Bc[4, 0] = 1.0 / current_lag_s
-    else:
-        Ac, Bc = A, B
-    nc = Ac.shape[0]
-    # Exact ZOH: expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]].
-    big = np.zeros((nc + 1, nc + 1))
-    big[:nc, :nc] = Ac
-    big[:nc, nc:] = Bc
-    e = sla.expm(big * dt)
-    Ad, Bd = e[:nc, :nc], e[:nc, nc:]
-    d = delay_cycles
-    n = nc + d
-    Af = np.zeros((n, n))
-    Bf = np.zeros((n, 1))
-    Af[:nc, :nc] = Ad
-    if d == 0:
-        Bf[:nc] = Bd
-    else:
-        Af[:nc, nc : nc + 1] = Bd  # the oldest buffered command drives the plant
-        for i in range(d - 1):  # shift the delay line
-            Af[nc + i, nc + i + 1] = 1.0
-        Bf[n - 1, 0] = 1.0  # the new command enters the newest slot
-    C = np.zeros((4, n))
-    C[:, :4] = np.eye(4)
-    return DiscretePlant(Af, Bf, C, dt, d, current_lag_s)
-
-
-# --- discrete controller (the cascade, linearised) -------------------------------------
-
-
-@dataclass(frozen=True)
-class DiscreteController:
-    """c_{k+1} = A c_k + B y_k,  τ_k = C c_k + D y_k,  y = [θ, φ, θ̇, φ̇] (deviations)."""
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    state_names: tuple[str, ...]
-
-
-def _filter_alpha(f_hz: float, dt: float) -> float:
-    return 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 1.0
-
-
-def cascade_controller(params: ControlParams) -> DiscreteController:
-    """The cascade of ``laws.PlaneController`` linearised about upright, as an LTI system.
-
-    Mirrors ``pid.Pid`` step by step (regulation, so θ_p = φ_p = 0 and both derivative modes
-    coincide): post-update filtered rates D = (1 − a) F + a d, post-update integrators
-    I' = I + ki T e; the next state takes the post-update values.
-    """
-    dt = params.dt_s
-    l_m = params.l_com_m
-    bt, bb = params.tracking, params.balance
-    a_t = _filter_alpha(bt.derivative_filter_hz, dt)
-    a_b = _filter_alpha(bb.derivative_filter_hz, dt)
-    names: list[str] = []
-    if bt.ki != 0.0:
-        names.append("I_tracking")
-    if a_t < 1.0 and bt.kd != 0.0:
-        names.append("F_tracking")
-    if bb.ki != 0.0:
-        names.append("I_balance")
-    if a_b < 1.0 and bb.kd != 0.0:
-        names.append("F_balance")
-    nc = len(names)
-    idx = {name: i for i, name in enumerate(names)}
-
-    # Every quantity is a row vector over [c (nc), y (4)].
-    def unit_c(name: str) -> np.ndarray:
-        v = np.zeros(nc + 4)
-        v[idx[name]] = 1.0
-        return v
-
-    def unit_y(i: int) -> np.ndarray:
-        v = np.zeros(nc + 4)
-        v[nc + i] = 1.0
-        return v
-
-    theta, phi, dtheta, dphi = (unit_y(i) for i in range(4))
-    e_t = -theta  # θ_p − θ
-    d_t = -dtheta  # θ̇_p − θ̇ (or −θ̇)
-    D_t = (1.0 - a_t) * unit_c("F_tracking") + a_t * d_t if "F_tracking" in idx else d_t
-    I_t = unit_c("I_tracking") + bt.ki * dt * e_t if "I_tracking" in idx else np.zeros(nc + 4)
-    phi_c = bt.kp * e_t + I_t + bt.kd * D_t
-    e_b = l_m * (phi_c - phi)  # ℓ sin φ_d − ℓ sin φ, linearised
-    d_b = -l_m * dphi  # the inner derivative signal (φ̇_c deliberately excluded)
-    D_b = (1.0 - a_b) * unit_c("F_balance") + a_b * d_b if "F_balance" in idx else d_b
-    I_b = unit_c("I_balance") + bb.ki * dt * e_b if "I_balance" in idx else np.zeros(nc + 4)
-    tau = -(bb.kp * e_b + I_b + bb.kd * D_b)
-
-    next_rows = {"I_tracking": I_t, "F_tracking": D_t, "I_balance": I_b, "F_balance": D_b}
-    rows = np.array([next_rows[name] for name in names]).reshape(nc, nc + 4)
-    return DiscreteController(
-        A=rows[:, :nc],
-        B=rows[:, nc:],
-        C=tau[:nc].reshape(1, nc),
-        D=tau[nc:].reshape(1, 4),
-        state_names=tuple(names),
-    )
-
-
-# --- closed loop -----------------------------------------------------------------------
-
-
-def closed_loop_matrix(
-    plant: DiscretePlant, ctrl: DiscreteController, input_gain: complex = 1.0
-) -> np.ndarray:
-    """Closed-loop transition matrix with a (possibly complex) gain at the plant input."""
-    Ap, Bp, Cp = plant.A, plant.B, plant.C
-    g = input_gain
-    top = np.hstack([Ap + g * Bp @ ctrl.D @ Cp, g * Bp @ ctrl.C])
-    bottom = np.hstack([ctrl.B @ Cp, ctrl.A])
-    return np.vstack([top, bottom])
-
-
-def closed_loop_eigenvalues(
-    plant: DiscretePlant, ctrl: DiscreteController, input_gain: complex = 1.0
-) -> np.ndarray:
-    return np.linalg.eigvals(closed_loop_matrix(plant, ctrl, input_gain))
-
-
-def spectral_radius(
-    plant: DiscretePlant, ctrl: DiscreteController, input_gain: complex = 1.0
-) -> float:
-    """max |z| of the closed-loop eigenvalues (< 1: asymptotically stable)."""
-    return float(np.max(np.abs(closed_loop_eigenvalues(plant, ctrl, input_gain))))
-
-
 def loop_transfer(
     plant: DiscretePlant, ctrl: DiscreteController, omega_radps: np.ndarray | float
 ) -> np.ndarray:
@@ -399,11 +232,15 @@ def _dc_gain(plant: DiscretePlant, ctrl: DiscreteController) -> float | None:
 
 
 def _refine(f, a: float, b: float) -> float:
+    import scipy.optimize as sopt  # design-time only: the runtime never needs scipy
+
     return float(sopt.brentq(f, a, b, xtol=1e-12, rtol=1e-12, maxiter=200))
 
 
 def loop_margins(plant: DiscretePlant, ctrl: DiscreteController, *, n_grid: int = 4000) -> Margins:
     """Gain (lower and upper), phase, delay and disk margins at the plant input."""
+    import scipy.optimize as sopt  # design-time only
+
     dt = plant.dt_s
     w_nyq = math.pi / dt
     w = np.concatenate([np.logspace(-3.0, math.log10(w_nyq), n_grid)[:-1], [w_nyq]])
@@ -670,6 +507,8 @@ def _structured_cost(
     M: np.ndarray,
 ) -> tuple[float, np.ndarray]:
     """J(F) = tr(P X0) for u = F M ξ and its exact gradient 2 (Bᵀ P A_cl + R F M) Λ Mᵀ."""
+    import scipy.linalg as sla  # design-time only
+
     Fm = F.reshape(1, -1)
     Acl = A + B @ Fm @ M
     if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1.0:
@@ -705,6 +544,9 @@ def design_lqr(
     3. Convert the pre-update integral s_k = T Σ_{i<k} θ_i used by the design model to the
        PID's post-update w_k = s_k + T θ_k: k_int = F_s, k_θ = F_θ − T F_s.
     """
+    import scipy.linalg as sla  # design-time only: the runtime never needs scipy
+    import scipy.optimize as sopt
+
     plants = [
         discrete_plant(m, rate_hz, delay_cycles=delay_cycles, current_lag_s=current_lag_s)
         for m in (model, *robust_models)

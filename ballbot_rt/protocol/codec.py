@@ -42,8 +42,8 @@ import can
 
 from ..errors import ConfigError, ProtocolError
 from . import crc as _crc
-from .constants import HEADER_SIGNALS
-from .schedule import MAX_DLC, Schedule
+from .constants import HEADER_SIGNALS, MAX_DLC
+from .schedule import Schedule
 
 if TYPE_CHECKING:
     from ..config import HwConfig

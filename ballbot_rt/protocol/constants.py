@@ -13,6 +13,7 @@ HEADER_SIGNALS: tuple[str, str, str] = ("CRC", "Counter", "Sender")
 """E2E header of every frame: CRC 0|8, Counter 8|4, Sender 12|4."""
 
 COUNTER_MODULO = 16  # 4-bit alive counter
+MAX_DLC = 8  # classic CAN
 
 
 class DriveState(enum.IntEnum):

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
+from .busload import bus_load_fraction, frame_bits
 from .constants import COUNTER_MODULO, heartbeat_message
 
 if TYPE_CHECKING:
@@ -41,7 +42,6 @@ __all__ = [
 
 CONTROLLER = "controller"  # node name of the controller in ``can.nodes`` and the DBC (BU_)
 
-MAX_DLC = 8  # classic CAN
 COUNTER_MASK = COUNTER_MODULO - 1  # the 4-bit alive counter wraps by design
 
 #: The messages the controller's logic depends on, by role (checked against the DBC).
@@ -86,19 +86,6 @@ def next_counter(counter: int) -> int:
 def counter_delta(newer: int, older: int) -> int:
     """How many counts ``newer`` is ahead of ``older``, modulo 16 (0..15)."""
     return (newer - older) & COUNTER_MASK
-
-
-def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
-    """Bits on the wire of a classic CAN data frame, 11-bit id (docs/DESIGN.md §4.5).
-
-    Nominal 47 + 8·dlc (SOF…EOF plus the 3-bit intermission); worst-case bit stuffing
-    adds ⌊(34 + 8·dlc − 1)/4⌋ (the 34 + 8·dlc bits from SOF to the CRC are stuffed).
-    An 8-byte frame: 111 nominal, 135 worst case.
-    """
-    if not 0 <= dlc <= MAX_DLC:
-        raise ValueError(f"classic CAN DLC is 0..8, got {dlc}")
-    nominal = 47 + 8 * dlc
-    return nominal + (34 + 8 * dlc - 1) // 4 if stuffed else nominal
 
 
 def _node(dbc_node: str) -> str:
@@ -241,9 +228,10 @@ class Schedule:
             worst += b_worst
             frames.append({"name": name, "dlc": mc.dlc, "bits": b_nom, "bits_worst": b_worst})
         hb_per_s = n_nodes / heartbeat_period_s
-        hb_dlc = codec[self.heartbeats[CONTROLLER]].dlc
-        load_nom = (nom * rate_hz + hb_per_s * frame_bits(hb_dlc, stuffed=False)) / bitrate
-        load_worst = (worst * rate_hz + hb_per_s * frame_bits(hb_dlc)) / bitrate
+        hb = (n_nodes, heartbeat_period_s, codec[self.heartbeats[CONTROLLER]].dlc)
+        dlcs = [f["dlc"] for f in frames]
+        load_nom = bus_load_fraction(dlcs, rate_hz, bitrate, *hb, stuffed=False)
+        load_worst = bus_load_fraction(dlcs, rate_hz, bitrate, *hb, stuffed=True)
         return {
             "rate_hz": rate_hz,
             "bitrate": bitrate,

@@ -10,8 +10,8 @@ import pytest
 
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol import constants
+from ballbot_rt.protocol.busload import frame_bits
 from ballbot_rt.protocol.codec import Codec
-from ballbot_rt.protocol.schedule import frame_bits
 
 # docs/ARCHITECTURE.md "CAN protocol", transcribed: message → (DLC, {signal: (start, length,
 # signed, scale, unit)}) for the payload signals.

@@ -1,0 +1,103 @@
+"""The robot's configuration as both CLIs load it: the file, then what needs the robot.
+
+:func:`ballbot_rt.config.load_config` checks a hardware YAML on its own (syntax, types,
+ranges, cross-field bounds). A config is only accepted for a run or a plan when it also
+fits the robot it describes, which needs the layers above the config: its DBC (the
+worst-case bus load of the cyclic schedule at the configured rate and bitrate, ≤ 70 %)
+and its control laws (the discrete closed loop of the design model with the one-cycle
+delay and the drive's current lag, stable). ``ballbot-plan`` and ``ballbot-rt`` both call
+:func:`load_robot_config`, so they refuse the same files with the same line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import HwConfig, load_config
+from ..control.discrete import cascade_controller, closed_loop_matrix, discrete_plant
+from ..control.laws import ControlParams
+from ..errors import BallbotError, ConfigError
+from ..protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
+from ..protocol.codec import Codec
+
+__all__ = ["check_bus_load", "check_closed_loop", "load_robot_config"]
+
+
+def load_robot_config(path: str | Path | None = None) -> HwConfig:
+    """Load a hardware YAML and check it against its DBC and its control laws."""
+    cfg = load_config(path)
+    check_bus_load(cfg)
+    check_closed_loop(cfg)
+    return cfg
+
+
+_DLC_CACHE: dict[tuple[Any, ...], tuple[tuple[int, ...], int]] = {}
+
+
+def check_bus_load(cfg: HwConfig) -> None:
+    """Worst-case load of the DBC's cyclic traffic at control.rate_hz ≤ 70 % of can.bitrate."""
+    path = cfg.dbc_path
+    try:
+        st = path.stat()
+        key: tuple[Any, ...] | None = (
+            str(path.resolve()),
+            st.st_mtime_ns,
+            st.st_size,
+            tuple(sorted(cfg.can.ids.items())),
+        )
+    except OSError:
+        key = None  # Codec.from_config names the problem
+    cached = _DLC_CACHE.get(key) if key is not None else None
+    if cached is None:
+        try:
+            codec = Codec.from_config(cfg)
+        except ConfigError:
+            raise
+        except BallbotError as exc:
+            raise ConfigError(cfg.source, "can.dbc", str(exc)) from None
+        sched = codec.schedule
+        cached = (
+            tuple(codec[name].dlc for name in sched.per_cycle),
+            max(codec[name].dlc for name in sched.heartbeats.values()),
+        )
+        if key is not None:
+            _DLC_CACHE.clear()  # one DBC at a time: the cache only saves re-parsing it
+            _DLC_CACHE[key] = cached
+    cycle, heartbeat_dlc = cached
+    c = cfg.can
+    load = worst_case_bus_load(
+        cycle, cfg.control.rate_hz, c.bitrate, len(c.nodes), c.heartbeat_period_s, heartbeat_dlc
+    )
+    if not load <= MAX_WORST_CASE_LOAD:
+        raise ConfigError(
+            cfg.source,
+            "can.bitrate",
+            f"worst-case bus load {100.0 * load:.0f} % at control.rate_hz = "
+            f"{cfg.control.rate_hz:g} Hz and {c.bitrate} bit/s exceeds "
+            f"{100.0 * MAX_WORST_CASE_LOAD:.0f} %",
+        )
+
+
+def check_closed_loop(cfg: HwConfig) -> None:
+    """The design model's discrete closed loop (one-cycle delay, drive lag) must be stable."""
+    rate = cfg.control.rate_hz
+    with np.errstate(all="ignore"):
+        plant = discrete_plant(
+            cfg.model, rate, delay_cycles=1, current_lag_s=cfg.drive.current_lag_s
+        )
+        ctrl = cascade_controller(ControlParams.from_config(cfg))
+        m = closed_loop_matrix(plant, ctrl)
+    if not np.all(np.isfinite(m)):
+        raise ConfigError(cfg.source, "model", "the linearised model is not finite")
+    radius = float(np.max(np.abs(np.linalg.eigvals(m))))
+    if not radius < 1.0:
+        raise ConfigError(
+            cfg.source,
+            "control.balance",
+            f"these control.balance/control.tracking gains do not stabilise the design "
+            f"model at {rate:g} Hz with the one-cycle delay (largest |z| = {radius:.4f} ≥ 1; "
+            "tools/design_gains.py designs stable ones)",
+        )

@@ -1,4 +1,4 @@
-"""CAN bus load of the cyclic schedule (DESIGN.md §4): the one home of the formula.
+"""CAN bus load of the cyclic schedule (docs/DESIGN.md §4.5): the one home of the formula.
 
 Every per-cycle frame is sent once per control period, each node's heartbeat once per
 ``heartbeat_period_s``; event frames (ESTOP) are not counted. Frame lengths: :func:`frame_bits` (classic CAN, 11-bit ids, interframe space included;

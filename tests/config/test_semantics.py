@@ -34,7 +34,7 @@ def test_committed_configs_load() -> None:
 
 
 def test_busload_formula_by_hand() -> None:
-    # 7 frames per cycle at 500 Hz + 4 heartbeats at 10 Hz, DESIGN.md §4 frame lengths
+    # 7 frames per cycle at 500 Hz + 4 heartbeats at 10 Hz, docs/DESIGN.md §4.5 frame lengths
     dlcs = (2, 7, 6, 8, 8, 5, 5)
     expected = (sum(frame_bits(n) for n in dlcs) * 500 + 40 * frame_bits(3)) / 1_000_000
     assert worst_case_bus_load(dlcs, 500.0, 1_000_000, 4, 0.1, 3) == pytest.approx(expected)

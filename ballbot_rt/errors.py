@@ -6,6 +6,11 @@ The CLIs turn any :class:`BallbotError` into one line on stderr and an exit code
 
 from __future__ import annotations
 
+#: Exit code of a run that completed (it would have exited 0) but whose records
+#: (telemetry.npz, summary.json, can.log) could not all be written, e.g. a full disk.
+#: A FAULT (3) takes precedence: the safety outcome matters more than the files.
+EXIT_RECORDS_INCOMPLETE = 4
+
 
 class BallbotError(Exception):
     """Root of every error this package raises on purpose."""

@@ -1,6 +1,7 @@
 """Atomic file writes, shared by every writer in the package (plans, run dirs, figures,
 YAML): a temp file in the same directory, fsync, ``os.replace``. A reader never sees a
-half-written file and a failed write leaves the old one (or none) in place.
+half-written file and a failed write leaves the old one (or none) in place. And the
+bounded reader of untrusted ``.npz`` files (:func:`read_npz`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 
 @contextlib.contextmanager
@@ -40,3 +42,55 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     """Replace ``path`` with ``data`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def read_npz(path: str | Path, *, max_bytes: int) -> dict[str, Any]:
+    """Read every array of an ``.npz`` without trusting it: no pickles, nothing allocated
+    beyond what the file really holds, at most ``max_bytes`` in all.
+
+    Each member's ``.npy`` header is read first: a header claiming more elements than the
+    member's bytes hold (``shape=(10**9,)`` in a 1 kB file) is refused before numpy
+    allocates the array, and so is a file whose members add up to more than
+    ``max_bytes``. Raises :class:`ValueError` with a one-line reason for anything that is
+    not such a file (truncated, not a zip, compressed members lying about their size, …).
+    """
+    import zipfile
+    import zlib
+
+    from numpy.lib import format as npy_format
+
+    out: dict[str, Any] = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            total = sum(i.file_size for i in infos)
+            if total > max_bytes:
+                raise ValueError(f"{total} bytes of arrays, more than {max_bytes}")
+            for info in infos:
+                name = info.filename.removesuffix(".npy")
+                with zf.open(info) as fh:
+                    version = npy_format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _fortran, dtype = npy_format.read_array_header_1_0(fh)
+                    elif version == (2, 0):
+                        shape, _fortran, dtype = npy_format.read_array_header_2_0(fh)
+                    else:
+                        raise ValueError(f"{info.filename}: unsupported .npy version {version}")
+                    if dtype.hasobject:
+                        raise ValueError(f"{info.filename}: object arrays are not allowed")
+                    count = 1
+                    for dim in shape:
+                        count *= dim
+                    if count * dtype.itemsize > info.file_size - fh.tell():
+                        raise ValueError(
+                            f"{info.filename}: header claims {shape} {dtype}, more than the "
+                            f"{info.file_size} bytes it holds"
+                        )
+                with zf.open(info) as fh:
+                    out[name] = npy_format.read_array(fh, allow_pickle=False)
+    except ValueError:
+        raise
+    except (OSError, EOFError, KeyError, RuntimeError, NotImplementedError, zlib.error,
+            zipfile.BadZipFile, TypeError, SyntaxError) as exc:  # fmt: skip
+        raise ValueError(f"{type(exc).__name__}: {exc}") from None
+    return out

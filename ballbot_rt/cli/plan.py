@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import math
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,37 +24,61 @@ from typing import Any
 from ..config import load_config
 from ..errors import PlanError, UsageError
 from ..fileio import write_bytes_atomic
-from .common import EXIT_OK, ArgumentParser, parse_xy, run_main
+from .common import (
+    DEBUG_FLAG,
+    EXIT_OK,
+    ArgumentParser,
+    bounded_float,
+    check_out_path,
+    join_negative_values,
+    parse_xy,
+    run_main,
+)
+
+#: Bounds of the planner's arguments (stated in --help): a move of more than this many
+#: metres or a duration beyond this is not a ballbot manoeuvre, and t_f sizes the plan.
+MAX_POSITION_M = 100.0
+MAX_VIA_SPEED_MPS = 10.0
+MAX_TF_S = 300.0
+#: Value-taking options whose value may start with '-' (``--to -1,0``).
+NUMBER_OPTIONS = frozenset({"--to", "--from", "--via", "--tf"})
 
 
 def _xy(text: str) -> tuple[float, float]:
-    values = parse_xy(text, "X,Y")
+    values = parse_xy(text, "X,Y", MAX_POSITION_M)
     if len(values) != 2:
-        raise argparse.ArgumentTypeError(f"expected X,Y (2 numbers), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected X,Y (2 numbers), got {text[:80]!r}")
     return values[0], values[1]
 
 
 def _via(text: str) -> tuple[float, float, float, float]:
     values = parse_xy(text, "X,Y,VX,VY")
     if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected X,Y,VX,VY (4 numbers), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected X,Y,VX,VY (4 numbers), got {text[:80]!r}")
+    if max(abs(values[0]), abs(values[1])) > MAX_POSITION_M:
+        raise argparse.ArgumentTypeError(f"expected |X|, |Y| ≤ {MAX_POSITION_M:g} m, got {text!r}")
+    if max(abs(values[2]), abs(values[3])) > MAX_VIA_SPEED_MPS:
+        raise argparse.ArgumentTypeError(
+            f"expected |VX|, |VY| ≤ {MAX_VIA_SPEED_MPS:g} m/s, got {text!r}"
+        )
     return values[0], values[1], values[2], values[3]
 
 
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a positive duration, got {text!r}")
-    return value
+_seconds = bounded_float(0.0, MAX_TF_S, lo_open=True)
+
+
+_POS_HELP = f"goal [m], |X|, |Y| ≤ {MAX_POSITION_M:g}; negative values as --to -1,0"
+_FROM_HELP = "start [m] (default 0,0)"
 
 
 def build_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="ballbot-plan",
         description="Plan ballbot body-angle trajectories (ICRA 2009, §IV–V) and inspect plans.",
+        epilog="Exit: 0 done, 1 internal error, 2 bad input (one line, nothing written).",
+    )
+    parser.add_argument(
+        DEBUG_FLAG, action="store_true", help="full traceback on an internal error (any position)"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -68,9 +90,16 @@ def build_parser() -> ArgumentParser:
         sp.add_argument("--plot", metavar="PNG", help="also write paper-style figures")
 
     st = sub.add_parser("static", help="static start → static goal")
-    st.add_argument("--to", type=_xy, required=True, metavar="X,Y", help="goal [m]")
-    st.add_argument("--from", dest="start", type=_xy, default=(0.0, 0.0), metavar="X,Y")
-    st.add_argument("--tf", type=_seconds, metavar="S", help="fixed duration (default: optimised)")
+    st.add_argument("--to", type=_xy, required=True, metavar="X,Y", help=_POS_HELP)
+    st.add_argument(
+        "--from", dest="start", type=_xy, default=(0.0, 0.0), metavar="X,Y", help=_FROM_HELP
+    )
+    st.add_argument(
+        "--tf",
+        type=_seconds,
+        metavar="S",
+        help=f"fixed duration, 0 < S ≤ {MAX_TF_S:g} (default: optimised)",
+    )
     st.add_argument("--method", choices=("exact", "nelder-mead"), default="exact")
     common_out(st)
     st.set_defaults(func=_cmd_static)
@@ -78,10 +107,13 @@ def build_parser() -> ArgumentParser:
     wp = sub.add_parser("waypoints", help="static start → non-static middles → static goal")
     wp.add_argument(
         "--via", type=_via, action="append", required=True, metavar="X,Y,VX,VY",
-        help="middle configuration: position [m] and velocity [m/s]; repeatable",
+        help=f"middle configuration: position [m] (|X|, |Y| ≤ {MAX_POSITION_M:g}) and "
+        f"velocity [m/s] (|VX|, |VY| ≤ {MAX_VIA_SPEED_MPS:g}); repeatable",
     )  # fmt: skip
-    wp.add_argument("--to", type=_xy, required=True, metavar="X,Y", help="goal [m]")
-    wp.add_argument("--from", dest="start", type=_xy, default=(0.0, 0.0), metavar="X,Y")
+    wp.add_argument("--to", type=_xy, required=True, metavar="X,Y", help=_POS_HELP)
+    wp.add_argument(
+        "--from", dest="start", type=_xy, default=(0.0, 0.0), metavar="X,Y", help=_FROM_HELP
+    )
     common_out(wp)
     wp.set_defaults(func=_cmd_waypoints)
 
@@ -98,18 +130,6 @@ def build_parser() -> ArgumentParser:
 
 
 # --- helpers --------------------------------------------------------------------------
-
-
-def _check_out(path: str, option: str) -> Path:
-    p = Path(path)
-    if p.is_dir():
-        raise UsageError(f"{option} {path}: is a directory")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise UsageError(f"{option} {path}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{option} {path}: directory {parent} is not writable")
-    return p
 
 
 class _Progress:
@@ -196,9 +216,9 @@ def _finish(plan: Any, args: argparse.Namespace, progress: _Progress) -> int:
 
 def _prepare(args: argparse.Namespace) -> Any:
     cfg = load_config(args.hw)
-    _check_out(args.out, "--out")
+    check_out_path(args.out, "--out")
     if args.plot:
-        _check_out(args.plot, "--plot")
+        check_out_path(args.plot, "--plot")
         if Path(args.plot).resolve() == Path(args.out).resolve():
             raise UsageError("--plot and --out name the same file")
     return cfg
@@ -285,7 +305,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from ..planner.planfile import load_plan
 
-    out = _check_out(args.out, "--out")
+    out = check_out_path(args.out, "--out")
     plan = load_plan(args.file)
     if out.resolve() == Path(args.file).resolve():
         raise UsageError("--out would overwrite the plan file")
@@ -293,8 +313,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _main(argv: Sequence[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+def _main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(join_negative_values(argv, NUMBER_OPTIONS))
     try:
         return int(args.func(args))
     except OSError as exc:  # e.g. disk full while writing: nothing half-written remains

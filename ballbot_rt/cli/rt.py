@@ -9,9 +9,14 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from .common import ArgumentParser, run_main
+from .common import DEBUG_FLAG, ArgumentParser, join_negative_values, run_main
 
 SUBCOMMAND_MODULES = ("run_cmd", "sim_cmd")
+#: Value-taking options whose value may start with '-' (the type then refuses it with
+#: its bound instead of argparse saying "expected one argument").
+NUMBER_OPTIONS = frozenset(
+    {"--hold", "--settle", "--duration", "--seed", "--lockstep-timeout", "--rt-priority", "--cpu"}
+)
 
 
 def build_parser() -> ArgumentParser:
@@ -20,6 +25,12 @@ def build_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="ballbot-rt",
         description="Ballbot real-time controller and CAN plant simulator.",
+        epilog="Exit: 0 done (also a SIGINT/SIGTERM stop), 1 internal error, 2 bad input "
+        "(one line, nothing written), 3 FAULT, 4 run completed but its records are "
+        "incomplete (e.g. disk full).",
+    )
+    parser.add_argument(
+        DEBUG_FLAG, action="store_true", help="full traceback on an internal error (any position)"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
@@ -28,8 +39,8 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def _main(argv: Sequence[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+def _main(argv: Sequence[str]) -> int:
+    args = build_parser().parse_args(join_negative_values(argv, NUMBER_OPTIONS))
     return int(args.func(args))
 
 

@@ -7,8 +7,10 @@
     ballbot-rt report RUN_DIR [--plot PNG] [--json]
 
 Exit codes (DESIGN.md §6): 0 done (also after a SIGINT/SIGTERM controlled stop); 2 bad
-input (one line); 3 the run ended in FAULT (safe stop done, reason printed) — for
-``check``: a node is missing or frames fail their E2E checks; 1 internal error.
+input (one line, nothing written); 3 the run ended in FAULT (safe stop done, reason
+printed) — for ``check``: a node is missing or frames fail their E2E checks; 4 the run
+completed but its records are incomplete (one line says which file, e.g. disk full);
+1 internal error (one line ``internal error: …``; ``--debug`` for the traceback).
 """
 
 from __future__ import annotations
@@ -22,7 +24,19 @@ from typing import Any
 
 from ..config import load_config
 from ..errors import UsageError
-from .common import EXIT_FAULT, EXIT_OK
+from .common import (
+    EXIT_FAULT,
+    EXIT_OK,
+    EXIT_RECORDS_INCOMPLETE,
+    bounded_float,
+    bounded_int,
+    check_log_dir,
+    check_out_path,
+    defer_signals,
+    parse_seed,
+    run_name,
+    safe_run_name,
+)
 
 RUN_EPILOG = """\
 examples:
@@ -33,36 +47,41 @@ examples:
 
 controller-side fault: stall@T:ms=X[,duration=S] makes the loop thread busy X ms per cycle
 (exercises the overrun budget); every other --fault KIND is injected by the simulator
-(see `ballbot-rt sim --help`). Exit: 0 done, 2 bad input, 3 FAULT (reason printed).
+(see `ballbot-rt sim --help`). Exit: 0 done, 1 internal error, 2 bad input, 3 FAULT
+(reason printed), 4 completed but records incomplete (e.g. disk full).
 """
 
 
-def _nonneg_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number ≥ 0, got {text!r}")
-    return v
+# Bounds of the numeric arguments (stated in --help). Durations size the telemetry that is
+# preallocated before the loop starts (``--hold``/``--settle``/``--duration`` × rate);
+# the whole run is also checked against telemetry.MAX_TELEMETRY_BYTES.
+MAX_HOLD_S = 600.0
+MAX_SETTLE_S = 600.0
+MAX_BALANCE_S = 1800.0
+MAX_CHECK_S = 600.0
+MAX_LOCKSTEP_TIMEOUT_S = 60.0
+MAX_CPU = 1023  # CPU_SETSIZE − 1
+MAX_CPUS_LISTED = 64
 
-
-def _pos_seconds(text: str) -> float:
-    v = _nonneg_seconds(text)
-    if v <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
+_hold_s = bounded_float(0.0, MAX_HOLD_S)
+_settle_s = bounded_float(0.0, MAX_SETTLE_S)
+_balance_s = bounded_float(0.0, MAX_BALANCE_S, lo_open=True)
+_check_s = bounded_float(0.0, MAX_CHECK_S, lo_open=True)
+_lockstep_timeout_s = bounded_float(0.0, MAX_LOCKSTEP_TIMEOUT_S, lo_open=True)
+_rt_priority = bounded_int(1, 99, what="a SCHED_FIFO priority")
 
 
 def _cpus(text: str) -> tuple[int, ...]:
+    parts = text.split(",")
     try:
-        cpus = tuple(int(p) for p in text.split(","))
+        cpus = tuple(int(p, 10) for p in parts) if len(parts) <= MAX_CPUS_LISTED else None
     except ValueError:
+        cpus = None
+    if cpus is None or any(not 0 <= c <= MAX_CPU for c in cpus):
         raise argparse.ArgumentTypeError(
-            f"expected CPU numbers like 1 or 2,3, got {text!r}"
-        ) from None
-    if any(c < 0 for c in cpus):
-        raise argparse.ArgumentTypeError(f"CPU numbers must be ≥ 0, got {text!r}")
+            f"expected CPU numbers 0..{MAX_CPU} like 1 or 2,3 (at most {MAX_CPUS_LISTED}), "
+            f"got {text[:80]!r}"
+        )
     return cpus
 
 
@@ -86,16 +105,27 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--lockstep-timeout",
-        type=_pos_seconds,
+        type=_lockstep_timeout_s,
         default=1.0,
         metavar="S",
         help="--lockstep without --sim (simulator in another process, e.g. over vcan): wait "
-        "at most S wall seconds for a cycle's frames (default 1)",
+        f"at most S wall seconds for a cycle's frames, 0 < S ≤ {MAX_LOCKSTEP_TIMEOUT_S:g} "
+        "(default 1)",
     )
     p.add_argument(
-        "--log-dir", metavar="DIR", default="runs", help="where run dirs go (default: runs)"
+        "--log-dir",
+        metavar="DIR",
+        default="runs",
+        help="where run dirs go (default: runs); must be a writable directory (or creatable "
+        "in one), checked before anything starts",
     )
-    p.add_argument("--name", help="run dir name suffix (default: plan name / 'balance')")
+    p.add_argument(
+        "--name",
+        type=run_name,
+        help="run dir name suffix: 1–64 letters, digits, '.', '_', '-', not starting with "
+        "'.', '_' or '-' (anything else is refused, not rewritten; default: the plan file's "
+        "name with other characters replaced by '_' / 'balance')",
+    )
     p.add_argument(
         "--fault",
         action="append",
@@ -103,7 +133,12 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
         metavar="KIND@T[:ARGS]",
         help="inject a fault (repeatable); see below",
     )
-    p.add_argument("--seed", type=int, help="simulator seed (default sim.seed)")
+    p.add_argument(
+        "--seed",
+        type=parse_seed,
+        metavar="N",
+        help="simulator seed, 0 ≤ N < 2**32 (default sim.seed)",
+    )
     p.add_argument(
         "--rt",
         action=argparse.BooleanOptionalAction,
@@ -111,8 +146,16 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
         help="real-time set-up: SCHED_FIFO, mlockall (not with --sim), gc freeze "
         "(default: on, except with --lockstep)",
     )
-    p.add_argument("--rt-priority", type=int, default=80, metavar="N", help="SCHED_FIFO prio")
-    p.add_argument("--cpu", type=_cpus, metavar="N[,M]", help="pin the loop thread to CPUs")
+    p.add_argument(
+        "--rt-priority",
+        type=_rt_priority,
+        default=80,
+        metavar="N",
+        help="SCHED_FIFO priority 1..99 (default 80)",
+    )
+    p.add_argument(
+        "--cpu", type=_cpus, metavar="N[,M]", help=f"pin the loop thread to CPUs 0..{MAX_CPU}"
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no status line, no summary")
     p.add_argument(
         "--feedforward",
@@ -135,14 +178,18 @@ def add_parser(sub: Any) -> None:
     run.add_argument("--plan", required=True, metavar="FILE", help="plan .npz (ballbot-plan)")
     _loop_options(run)
     run.add_argument(
-        "--hold", type=_nonneg_seconds, default=5.0, metavar="S", help="HOLD time (default 5)"
+        "--hold",
+        type=_hold_s,
+        default=5.0,
+        metavar="S",
+        help=f"HOLD time, 0 ≤ S ≤ {MAX_HOLD_S:g} (default 5)",
     )
     run.add_argument(
         "--settle",
-        type=_nonneg_seconds,
+        type=_settle_s,
         default=1.0,
         metavar="S",
-        help="BALANCE time before TRACK starts (default 1)",
+        help=f"BALANCE time before TRACK starts, 0 ≤ S ≤ {MAX_SETTLE_S:g} (default 1)",
     )
     run.set_defaults(func=cmd_run)
 
@@ -153,7 +200,13 @@ def add_parser(sub: Any) -> None:
         epilog=RUN_EPILOG.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    bal.add_argument("--duration", type=_pos_seconds, default=10.0, metavar="S", help="default 10")
+    bal.add_argument(
+        "--duration",
+        type=_balance_s,
+        default=10.0,
+        metavar="S",
+        help=f"balancing time, 0 < S ≤ {MAX_BALANCE_S:g} (default 10)",
+    )
     _loop_options(bal)
     bal.set_defaults(func=cmd_balance)
 
@@ -166,7 +219,11 @@ def add_parser(sub: Any) -> None:
     )
     _bus_options(chk)
     chk.add_argument(
-        "--duration", type=_pos_seconds, default=2.0, metavar="S", help="listen S seconds"
+        "--duration",
+        type=_check_s,
+        default=2.0,
+        metavar="S",
+        help=f"listen S seconds, 0 < S ≤ {MAX_CHECK_S:g} (default 2)",
     )
     chk.add_argument(
         "--sync",
@@ -244,6 +301,9 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
         if rt_on
         else None
     )
+    _check_telemetry_size(spec, cfg, mode)
+    log_dir = check_log_dir(args.log_dir)  # last: every other input is valid by now
+    name = args.name or (safe_run_name(Path(args.plan).stem) if mode == "run" else mode)
     tty = sys.stderr.isatty() and not args.quiet
     opts = SessionOptions(
         cfg=cfg,
@@ -255,19 +315,39 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
         seed=args.seed,
         interface=args.interface,
         channel=args.channel,
-        log_dir=Path(args.log_dir),
-        run_name=args.name,
+        log_dir=log_dir,
+        run_name=name,
         rt=rt,
         status=sys.stderr if tty else None,
     )
     res = run_session(opts)
-    if not args.quiet:
-        print(format_summary(res.summary, res.run_dir))
-    if res.exit_code == EXIT_FAULT:
-        f = res.summary["fault"]
-        t = f"{f['t_s']:.3f} s" if f["t_s"] is not None else "?"
-        print(f"FAULT at cycle {f['cycle']} (t = {t}): {f['reason']}", file=sys.stderr)
+    with defer_signals():  # the run is over: report it completely
+        if not args.quiet:
+            print(format_summary(res.summary, res.run_dir))
+        if res.exit_code == EXIT_FAULT:
+            f = res.summary["fault"]
+            t = f"{f['t_s']:.3f} s" if f["t_s"] is not None else "?"
+            print(f"FAULT at cycle {f['cycle']} (t = {t}): {f['reason']}", file=sys.stderr)
+        lost = res.extras.get("records_incomplete")
+        if lost:
+            code = "" if res.exit_code == EXIT_FAULT else f" (exit {EXIT_RECORDS_INCOMPLETE})"
+            print(f"warning: records incomplete{code}: {'; '.join(lost)}", file=sys.stderr)
     return res.exit_code
+
+
+def _check_telemetry_size(spec: Any, cfg: Any, mode: str) -> None:
+    """Refuse a run whose preallocated telemetry would not fit, before allocating it."""
+    from ..runtime.telemetry import MAX_TELEMETRY_BYTES, telemetry_bytes
+
+    capacity = spec.capacity(cfg)
+    need = telemetry_bytes(capacity)
+    if need > MAX_TELEMETRY_BYTES:
+        args = "--settle, --hold or the plan" if mode == "run" else "--duration"
+        raise UsageError(
+            f"the run would take up to {spec.duration_s(cfg):.0f} s at "
+            f"{cfg.control.rate_hz:g} Hz: {need / 2**20:.0f} MiB of telemetry, more than the "
+            f"{MAX_TELEMETRY_BYTES / 2**20:.0f} MiB a run may record; shorten {args}"
+        )
 
 
 def _fmt(v: Any, fmt: str, unit: str = "") -> str:
@@ -328,18 +408,23 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ..runtime.report import load_run, plot_run
+    from ..runtime.report import RunData, load_run_telemetry, load_summary, plot_run
 
-    run = load_run(args.run_dir)
+    summary = load_summary(args.run_dir)  # a damaged run dir: one line, exit 2
+    run_dir = Path(args.run_dir)
     if args.plot:
-        plot_run(run, Path(args.plot))
+        png = check_out_path(args.plot, "--plot")
+        arrays, meta = load_run_telemetry(run_dir)  # before anything is written
+        plot_run(RunData(run_dir, arrays, meta, summary), png)
     if args.json:
-        print(json.dumps(run.summary, indent=2, sort_keys=True))
+        print(json.dumps(summary, indent=2, sort_keys=True))
     else:
-        print(format_summary(run.summary, run.run_dir))
-        if run.summary.get("fault"):
-            f = run.summary["fault"]
+        print(format_summary(summary, run_dir))
+        if summary.get("fault"):
+            f = summary["fault"]
             print(f"  FAULT at cycle {f['cycle']}: {f['reason']}")
         if args.plot:
             print(f"  figure {args.plot}")
+    if not args.plot:  # the summary is shown; a missing/damaged telemetry is still an error
+        load_run_telemetry(run_dir)
     return EXIT_OK

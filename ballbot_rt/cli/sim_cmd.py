@@ -11,7 +11,6 @@ opened: one line, exit 2.
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import threading
@@ -20,7 +19,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from ..config import HwConfig, load_config
-from .common import EXIT_OK
+from .common import EXIT_OK, bounded_float, parse_seed
 
 SIM_EPILOG = """\
 faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC;
@@ -44,24 +43,8 @@ examples:
 """
 
 
-def _pos_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a seed ≥ 0, got {text!r}")
-    return v
+MAX_SIM_DURATION_S = 7 * 24 * 3600.0  # a week of wall time (threading.Timer's range)
+_duration_s = bounded_float(0.0, MAX_SIM_DURATION_S, lo_open=True)
 
 
 def add_parser(sub: Any) -> None:
@@ -94,12 +77,15 @@ def add_parser(sub: Any) -> None:
         metavar="KIND@T[:ARGS]",
         help="inject a fault (repeatable), in addition to sim.faults of the YAML",
     )
-    p.add_argument("--seed", type=_seed, metavar="N", help="random seed (default sim.seed)")
+    p.add_argument(
+        "--seed", type=parse_seed, metavar="N", help="random seed, 0 ≤ N < 2**32 (default sim.seed)"
+    )
     p.add_argument(
         "--duration",
-        type=_pos_seconds,
+        type=_duration_s,
         metavar="S",
-        help="exit after S seconds of wall time (default: until SIGINT/SIGTERM)",
+        help=f"exit after S seconds of wall time, 0 < S ≤ {MAX_SIM_DURATION_S:g} "
+        "(default: until SIGINT/SIGTERM)",
     )
     p.set_defaults(func=cmd_sim)
 

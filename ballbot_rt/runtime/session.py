@@ -15,8 +15,10 @@ in-process tests call). Order of events:
 
 Exit codes (DESIGN.md §6): 0 the run completed — including a stop requested by
 SIGINT/SIGTERM, which is a controlled stop the operator asked for (``summary.json``
-``end`` says which); 3 it ended in FAULT; 1 internal error (the exception propagates
-after the run dir is written).
+``end`` says which); 3 it ended in FAULT; 4 it completed but a record could not be
+written (a full disk: ``SessionResult.extras["records_incomplete"]`` and summary.json
+``records_incomplete`` say which); 1 internal error (the exception propagates after
+the run dir is written).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from ..config import HwConfig, config_to_dict
-from ..errors import UsageError
+from ..errors import EXIT_RECORDS_INCOMPLETE, UsageError
 from ..protocol.bus import id_filters, open_bus
 from ..protocol.codec import Codec
 from ..protocol.constants import heartbeat_message
@@ -111,7 +113,10 @@ def parse_stall(text: str) -> Stall:
     """``stall@T:ms=X[,duration=S][,every=N]`` (controller-side fault) → :class:`Stall`."""
     head, _, args = text.partition(":")
     _, _, at_text = head.partition("@")
-    syntax = "expected stall@T:ms=X[,duration=S][,every=N] with T ≥ 0, X > 0, S > 0, N ≥ 1"
+    syntax = (
+        "expected stall@T:ms=X[,duration=S][,every=N] with 0 ≤ T ≤ 86400, 0 < X ≤ 1000, "
+        "S > 0, 1 ≤ N ≤ 1000000"
+    )
     try:
         at = float(at_text) if at_text.strip() else 0.0
         kv = dict(part.split("=", 1) for part in args.split(",") if part.strip())
@@ -122,9 +127,9 @@ def parse_stall(text: str) -> Stall:
         raise UsageError(f"--fault {text!r}: {syntax}") from None
     if kv:
         raise UsageError(f"--fault {text!r}: unknown argument {next(iter(kv))!r} for stall")
-    if not (math.isfinite(at) and at >= 0 and math.isfinite(ms) and ms > 0 and duration > 0):
+    if not (0 <= at <= 86400 and 0 < ms <= 1000 and duration > 0):  # NaN fails too
         raise UsageError(f"--fault {text!r}: {syntax}")
-    if every < 1:
+    if not 1 <= every <= 1_000_000:
         raise UsageError(f"--fault {text!r}: {syntax}")
     return Stall(at_s=at, ms=ms, until_s=at + duration, every=every)
 
@@ -368,8 +373,6 @@ def run_session(opts: SessionOptions) -> SessionResult:
     except BaseException as exc:  # written up below, re-raised after the run dir is complete
         error = exc
     finally:
-        for sig, handler in old_handlers.items():
-            signal.signal(sig, handler)
         if status is not None:
             status.stop_event.set()
             status.join(timeout=1.0)
@@ -380,9 +383,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
             try:
                 logger.stop()
             except Exception as exc:  # the run's other files still get written
-                log_error = f"can.log not written: {type(exc).__name__}: {exc}"
-                print(f"warning: {log_error}", file=sys.stderr)
+                log_error = f"can.log not written ({_why(exc)}, {logger.frames_lost} frames lost)"
     if run_dir is None:  # failed before anything was started: nothing to write
+        _restore_handlers(old_handlers)
         for b in closers:
             with contextlib.suppress(Exception):
                 b.shutdown()
@@ -400,32 +403,63 @@ def run_session(opts: SessionOptions) -> SessionResult:
             skipped_periods=int(tel.column("skipped_periods").sum()),
             wall_s=math.nan,
         )
-    summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
-    summary["can_log"] = log_error or "can.log"
-    summary["frames"]["logged"] = logger.frames if logger is not None else 0
-    arrays = tel.arrays()
-    meta = {
-        "schema": TELEMETRY_SCHEMA,
-        "rate_hz": cfg.control.rate_hz,
-        "lockstep": spec.lockstep,
-        "sim": opts.sim,
-        "mode": opts.mode,
-        "plan": opts.plan_path,
-        "cyclic_messages": list(CYCLIC_MESSAGES),
-        "states": [s.name for s in State],
-        "columns": column_docs(),
-    }
+    # A full disk must not turn a completed run into a crash: each record is written on
+    # its own (atomically: a failed one leaves no temp file), what is missing is listed in
+    # summary.json (if that fits) and the result, and the exit code says so.
+    lost = [log_error] if log_error else []
     try:
-        write_telemetry(run_dir / "telemetry.npz", arrays, meta)
-        write_summary(run_dir / "summary.json", summary)
+        summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
+        summary["can_log"] = log_error or "can.log"
+        summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        arrays = tel.arrays()
+        meta = {
+            "schema": TELEMETRY_SCHEMA,
+            "rate_hz": cfg.control.rate_hz,
+            "lockstep": spec.lockstep,
+            "sim": opts.sim,
+            "mode": opts.mode,
+            "plan": opts.plan_path,
+            "cyclic_messages": list(CYCLIC_MESSAGES),
+            "states": [s.name for s in State],
+            "columns": column_docs(),
+        }
+        try:
+            write_telemetry(run_dir / "telemetry.npz", arrays, meta)
+        except OSError as exc:
+            lost.append(f"telemetry.npz not written ({_why(exc)})")
+        if lost:
+            summary["records_incomplete"] = list(lost)
+        try:
+            write_summary(run_dir / "summary.json", summary)
+        except OSError as exc:
+            lost.append(f"summary.json not written ({_why(exc)})")
     finally:
+        # The loop's handlers (a stop request, harmless now) stay until the records are
+        # written: a signal must not interrupt the write-up.
+        _restore_handlers(old_handlers)
         for b in closers:
             with contextlib.suppress(Exception):
                 b.shutdown()
     if error is not None:
         raise error
     code = EXIT_FAULT if result.state is State.FAULT else EXIT_OK
-    return SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
+    if lost and code == EXIT_OK:
+        code = EXIT_RECORDS_INCOMPLETE
+    res = SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
+    res.extras["records_incomplete"] = lost
+    return res
+
+
+def _restore_handlers(old_handlers: dict[int, Any]) -> None:
+    for sig, handler in old_handlers.items():
+        signal.signal(sig, handler)
+
+
+def _why(exc: BaseException) -> str:
+    """``No space left on device`` rather than ``[Errno 28] … : '/path/…tmp-x'``."""
+    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or (
+        f"{type(exc).__name__}: {exc}"
+    )
 
 
 def build_summary(

@@ -18,6 +18,7 @@ lockstep run is in ``summary.json`` (``wall_s``, ``real_time_factor``), not the 
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -65,12 +66,34 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
+#: The most telemetry one run may preallocate (the CLIs refuse longer runs before anything
+#: starts; ``report`` refuses bigger files). Writing the run dir copies the buffers about
+#: three times, so a run at this bound peaks near 1 GiB.
+MAX_TELEMETRY_BYTES = 256 * 2**20
+
+
+def row_bytes() -> int:
+    """Bytes of one telemetry row (every column)."""
+    scalar = sum(np.dtype(d).itemsize for d, _ in SCALAR_COLUMNS.values())
+    return scalar + sum(2 * np.dtype(d).itemsize for d, _ in PLANE_COLUMNS.values())
+
+
+def telemetry_bytes(capacity: int) -> int:
+    """Bytes :class:`Telemetry` preallocates for ``capacity`` rows."""
+    return capacity * row_bytes()
+
+
 class Telemetry:
     """Preallocated per-cycle telemetry (one row per cycle, ``capacity`` rows)."""
 
     def __init__(self, capacity: int) -> None:
         if capacity <= 0:
             raise ValueError("telemetry capacity must be positive")
+        if telemetry_bytes(capacity) > MAX_TELEMETRY_BYTES:  # the CLIs say it in one line first
+            raise ValueError(
+                f"telemetry of {capacity} rows exceeds MAX_TELEMETRY_BYTES "
+                f"({MAX_TELEMETRY_BYTES // 2**20} MiB)"
+            )
         self.capacity = capacity
         self.n = 0  # rows recorded
         self._arrays: dict[str, np.ndarray] = {}
@@ -152,6 +175,11 @@ class CanLogger:
     ``can.log.tmp-XXXX`` while running and moved into place by :meth:`stop`, so a reader
     never sees a half-written log under the final name; every frame the handle received
     is in it.
+
+    A write error (a full disk) never reaches the loop: the temp file is removed at once
+    (its space is needed for telemetry.npz and summary.json), the thread keeps draining the
+    handle so its queue cannot grow, counting ``frames_lost``, and :meth:`stop` raises
+    :class:`OSError` — no temp file is left either way.
     """
 
     BATCH_S = 0.05
@@ -164,11 +192,17 @@ class CanLogger:
         fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
         os.close(fd)
         self._tmp = Path(tmp)
-        # candump lines are "(ts) CHANNEL ID#DATA": the channel must be one word.
-        self._writer = can.CanutilsLogWriter(self._tmp, channel=channel_name.replace(" ", "_"))
+        try:
+            # candump lines are "(ts) CHANNEL ID#DATA": the channel must be one word.
+            self._writer = can.CanutilsLogWriter(self._tmp, channel=channel_name.replace(" ", "_"))
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
         self.frames = 0
+        self.frames_lost = 0
         self._stop = threading.Event()
-        self._error: BaseException | None = None
+        self._error: BaseException | None = None  # reading the bus failed
+        self.write_error: OSError | None = None  # writing the file failed (e.g. ENOSPC)
         self._thread = threading.Thread(target=self._run, name="ballbot-canlog", daemon=True)
         self._thread.start()
 
@@ -176,32 +210,56 @@ class CanLogger:
     def native_id(self) -> int | None:
         return self._thread.native_id
 
+    def _pump(self) -> None:
+        """Write (or, after a write error, count as lost) every frame queued on the handle."""
+        recv = self._bus.recv
+        while (msg := recv(0.0)) is not None:
+            if self.write_error is not None:
+                self.frames_lost += 1
+                continue
+            try:
+                self._writer.on_message_received(msg)
+                self.frames += 1
+            except OSError as exc:
+                self.write_error = exc
+                self.frames_lost += 1
+                self._discard()
+
+    def _discard(self) -> None:
+        """Close the writer whatever state its file is in and remove the temp file."""
+        with contextlib.suppress(Exception):
+            self._writer.stop()
+        self._tmp.unlink(missing_ok=True)
+
     def _run(self) -> None:
         # Batches: wake every BATCH_S and write everything queued since. Waking per frame
         # (≈ 3500 frames/s at 500 Hz) would take the GIL from the loop thread each time.
-        recv = self._bus.recv
-        write = self._writer.on_message_received
         try:
             while not self._stop.wait(self.BATCH_S):
-                while (msg := recv(0.0)) is not None:
-                    write(msg)
-                    self.frames += 1
+                self._pump()
         except BaseException as exc:  # reported by stop(); the loop never depends on it
             self._error = exc
 
     def stop(self) -> None:
-        """Stop the thread, write what is still queued, close and move the log into place."""
+        """Stop the thread, write what is still queued, close and move the log into place.
+
+        Raises (after removing the temp file) if the log could not be written completely.
+        """
         self._stop.set()
         self._thread.join(timeout=5.0)
-        if self._error is not None:
-            raise self._error
-        while (msg := self._bus.recv(0.0)) is not None:
-            self._writer.on_message_received(msg)
-            self.frames += 1
-        self._writer.stop()
-        with open(self._tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(self._tmp, self.path)
+        try:
+            if self._error is not None:
+                raise self._error
+            self._pump()
+            if self.write_error is not None:
+                raise self.write_error
+            self._writer.stop()
+            with open(self._tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self._discard()
+            raise
 
 
 # --- summary statistics ------------------------------------------------------------------

@@ -98,8 +98,18 @@ class _ArgError(Exception):
 # --- argument parsers (accept the CLI's strings and YAML's typed values alike) -----------
 
 
+#: Bounds of the fault arguments (one line naming the argument and its bound otherwise).
+MAX_FAULT_TIME_S = 86400.0  # T and duration=: a day of (simulated) time
+MAX_PUSH_TORQUE_NM = 10000.0  # far beyond a fall; keeps the plant's arithmetic finite
+MAX_PUSH_DURATION_S = 10.0
+MAX_LATENCY_MS = 1000.0
+MAX_SPOOF_CURRENT_A = 1000.0  # the wire saturates at ±32.767 A anyway
+
+
 def _number(v: Any) -> float:
     if isinstance(v, bool):
+        raise ValueError
+    if isinstance(v, str) and len(v) > 100:  # float() of a huge digit string is slow
         raise ValueError
     x = float(v)
     if not math.isfinite(x):
@@ -107,16 +117,25 @@ def _number(v: Any) -> float:
     return x
 
 
+def _bounded(lo: float, hi: float, unit: str, *, lo_open: bool = False) -> Callable[[Any], float]:
+    def parse(v: Any) -> float:
+        x = _number(v)
+        if not ((lo < x) if lo_open else (lo <= x)) or x > hi:
+            raise ValueError
+        return x
+
+    if lo_open and lo == 0.0:
+        parse.__doc__ = f"a finite number > 0 and ≤ {hi:g}{unit}"
+    elif lo == -hi:
+        parse.__doc__ = f"a finite number with |x| ≤ {hi:g}{unit}"
+    else:
+        parse.__doc__ = f"a finite number {lo:g}..{hi:g}{unit}"
+    return parse
+
+
 def _probability(v: Any) -> float:
     x = _number(v)
     if not 0.0 <= x <= 1.0:
-        raise ValueError
-    return x
-
-
-def _positive(v: Any) -> float:
-    x = _number(v)
-    if not x > 0.0:
         raise ValueError
     return x
 
@@ -127,10 +146,13 @@ def _int(v: Any) -> int:
     if isinstance(v, int):
         return v
     if isinstance(v, float):
-        if v != int(v):
+        if not math.isfinite(v) or v != int(v):
             raise ValueError
         return int(v)
-    return int(str(v).strip(), 0)  # 0x… hex accepted (CAN ids)
+    text = str(v).strip()
+    if len(text) > 20:  # int() of a huge digit string is slow (and never in range)
+        raise ValueError
+    return int(text, 0)  # 0x… hex accepted (CAN ids)
 
 
 def _int_range(lo: int, hi: int) -> Callable[[Any], int]:
@@ -170,7 +192,6 @@ def _nan_value(v: Any) -> str | float:
 
 _number.__doc__ = "a finite number"
 _probability.__doc__ = "a probability 0..1"
-_positive.__doc__ = "a number > 0"
 _text.__doc__ = "a name"
 _nan_value.__doc__ = "max, min or a finite number"
 
@@ -186,7 +207,7 @@ class _Kind:
 
 _NODE_ANY = _choice("all", *SIM_NODES)
 _NODE_ONE = _choice(*SIM_NODES)
-_DURATION = (_positive, math.inf)
+_DURATION = (_bounded(0.0, MAX_FAULT_TIME_S, " s", lo_open=True), math.inf)
 
 FAULT_KINDS: dict[str, _Kind] = {
     "drop": _Kind(
@@ -197,7 +218,7 @@ FAULT_KINDS: dict[str, _Kind] = {
         "cyclic answers sent N cycles / ms late",
         {
             "cycles": (_int_range(1, 1000), _ALL),
-            "ms": (_positive, _ALL),
+            "ms": (_bounded(0.0, MAX_LATENCY_MS, " ms", lo_open=True), _ALL),
             "node": (_NODE_ANY, "all"),
         },
     ),
@@ -228,7 +249,7 @@ FAULT_KINDS: dict[str, _Kind] = {
         {
             "sender": (_int_range(0, 15), _ALL),
             "msg": (_choice("both", *(m.lower() for m in COMMAND_MESSAGES)), "both"),
-            "current": (_number, _ALL),
+            "current": (_bounded(-MAX_SPOOF_CURRENT_A, MAX_SPOOF_CURRENT_A, " A"), _ALL),
             "enable": (_int_range(0, 1), 1),
         },
     ),
@@ -242,7 +263,11 @@ FAULT_KINDS: dict[str, _Kind] = {
     ),
     "push": _Kind(
         "external torque impulse on the body",
-        {"torque": (_number, 30.0), "axis": (_choice("x", "y"), "x"), "duration": (_positive, 0.1)},
+        {
+            "torque": (_bounded(-MAX_PUSH_TORQUE_NM, MAX_PUSH_TORQUE_NM, " N·m"), 30.0),
+            "axis": (_choice("x", "y"), "x"),
+            "duration": (_bounded(0.0, MAX_PUSH_DURATION_S, " s", lo_open=True), 0.1),
+        },
     ),
 }
 
@@ -268,7 +293,7 @@ class Fault:
         if self.source is not None:
             key = f"{self.key}.args.{arg}" if arg else self.key
             return ConfigError(self.source, key, problem)
-        return UsageError(f"--fault {self.origin!r}: {problem}")
+        return UsageError(f"--fault {_short(self.origin)}: {problem}")
 
 
 def _resolve(
@@ -276,15 +301,18 @@ def _resolve(
 ) -> tuple[float, float, frozenset[str], dict[str, Any]]:
     if kind not in FAULT_KINDS:
         raise _ArgError(
-            "kind", f"unknown fault kind {kind!r} (expected one of: {', '.join(FAULT_KINDS)})"
+            "kind",
+            f"unknown fault kind {_short(kind)} (expected one of: {', '.join(FAULT_KINDS)})",
         )
     spec = FAULT_KINDS[kind]
     try:
         at = _number(at_s)
-        if at < 0.0:
+        if not 0.0 <= at <= MAX_FAULT_TIME_S:
             raise ValueError
-    except (TypeError, ValueError):
-        raise _ArgError("at_s", f"expected a time ≥ 0 s, got {at_s!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise _ArgError(
+            "at_s", f"expected a time ≥ 0 s and ≤ {MAX_FAULT_TIME_S:g} s, got {_short(at_s)}"
+        ) from None
     allowed = dict(spec.args)
     if not spec.latched and "duration" not in allowed:
         allowed["duration"] = _DURATION
@@ -292,16 +320,16 @@ def _resolve(
     if unknown:
         raise _ArgError(
             unknown[0],
-            f"unknown argument {unknown[0]!r} for {kind} (expected: {', '.join(allowed)})",
+            f"unknown argument {_short(unknown[0])} for {kind} (expected: {', '.join(allowed)})",
         )
     args: dict[str, Any] = {}
     for name, (parse, default) in allowed.items():
         if name in raw:
             try:
                 args[name] = parse(raw[name])
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise _ArgError(
-                    name, f"{kind} {name}: expected {parse.__doc__}, got {raw[name]!r}"
+                    name, f"{kind} {name}: expected {parse.__doc__}, got {_short(raw[name])}"
                 ) from None
         elif default is not _ALL:
             args[name] = default
@@ -331,6 +359,12 @@ def _resolve(
     return at, at + duration, nodes, args
 
 
+def _short(v: Any) -> str:
+    """``repr`` for a one-line message: at most 80 characters."""
+    r = repr(v)
+    return r if len(r) <= 80 else r[:77] + "…"
+
+
 def parse_fault(text: str, cfg: HwConfig) -> Fault:
     """Parse the CLI syntax ``KIND[@T][:ARG=VALUE,…]``; :class:`UsageError` on a bad part."""
     src = text.strip()
@@ -344,18 +378,18 @@ def parse_fault(text: str, cfg: HwConfig) -> Fault:
             name = name.strip().lower()
             if not eq or not name or not value.strip():
                 raise UsageError(
-                    f"--fault {src!r}: expected ARG=VALUE, got {part.strip()!r}"
+                    f"--fault {_short(src)}: expected ARG=VALUE, got {_short(part.strip())}"
                     " (syntax KIND@T[:ARG=VALUE,…])"
                 )
             if name in raw:
-                raise UsageError(f"--fault {src!r}: argument {name!r} given twice")
+                raise UsageError(f"--fault {_short(src)}: argument {_short(name)} given twice")
             raw[name] = value.strip()
     if not kind:
-        raise UsageError(f"--fault {src!r}: missing fault kind (syntax KIND@T[:ARG=VALUE,…])")
+        raise UsageError(f"--fault {_short(src)}: missing fault kind (syntax KIND@T[:ARG=VALUE,…])")
     try:
         at, until, nodes, args = _resolve(kind, at_text.strip() if at_sep else 0.0, raw, cfg)
     except _ArgError as exc:
-        raise UsageError(f"--fault {src!r}: {exc.problem}") from None
+        raise UsageError(f"--fault {_short(src)}: {exc.problem}") from None
     return Fault(kind, at, until, nodes, args, origin=src)
 
 
@@ -416,7 +450,7 @@ def check_fault_targets(faults: Iterable[Fault], codec: Codec) -> None:
             names = {m for n in f.nodes for m in NODE_MESSAGES[n]}
             if f.args["msg"].upper() not in names:
                 raise f.error(
-                    f"msg {f.args['msg']!r} is not sent by node(s) {', '.join(sorted(f.nodes))}"
+                    f"msg {_short(f.args['msg'])} is not sent by node(s) {', '.join(sorted(f.nodes))}"
                     f" (expected one of: {', '.join(sorted(names))})",
                     "msg",
                 )
@@ -430,7 +464,7 @@ def check_fault_targets(faults: Iterable[Fault], codec: Codec) -> None:
             targets = tuple(s for s in allowed if s.lower() == sig.lower())
             if not targets:
                 raise f.error(
-                    f"signal {sig!r} is not a measurement of {node}"
+                    f"signal {_short(sig)} is not a measurement of {node}"
                     f" (expected one of: {', '.join(allowed)})",
                     "signal",
                 )

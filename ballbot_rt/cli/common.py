@@ -284,6 +284,8 @@ def check_log_dir(text: str, option: str = "--log-dir") -> Path:
     will be created) must be a directory in which a probe file can be created and removed;
     nothing is created otherwise (the run creates the directory itself).
     """
+    if "\x00" in text:  # Path.exists() says False for it; mkdir would raise ValueError
+        raise UsageError(f"{option} {text!r}: contains a NUL byte")
     path = Path(text)
     try:
         if path.exists() and not path.is_dir():
@@ -306,6 +308,8 @@ def check_log_dir(text: str, option: str = "--log-dir") -> Path:
 
 def check_out_path(path: str, option: str) -> Path:
     """An output file's path: not a directory, in an existing writable directory."""
+    if "\x00" in path:
+        raise UsageError(f"{option} {path!r}: contains a NUL byte")
     p = Path(path)
     try:
         if p.is_dir():

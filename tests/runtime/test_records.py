@@ -1,0 +1,117 @@
+"""A full disk while a run is recorded (issue 9, item 3), injected as ENOSPC into the
+writers (any user; the real tmpfs version is in tests/cli/test_cli_safety.py).
+
+The loop must not notice (lockstep telemetry identical to an undisturbed run), the run
+ends as it would have, the missing records are listed, no temp file is left, and the
+exit code is 4 (3 if the run FAULTed: the safety outcome wins).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from ballbot_rt.config import HwConfig
+from ballbot_rt.errors import EXIT_RECORDS_INCOMPLETE
+from ballbot_rt.protocol.bus import open_bus
+from ballbot_rt.runtime import session as session_mod
+from ballbot_rt.runtime.telemetry import CanLogger
+
+from .conftest import session
+
+
+def _enospc(*_args, **_kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def _full_after(n_frames: int):
+    write = can.CanutilsLogWriter.on_message_received
+    count = {"n": 0}
+
+    def on_message_received(self, msg):
+        count["n"] += 1
+        if count["n"] > n_frames:
+            _enospc()
+        write(self, msg)
+
+    return on_message_received
+
+
+def _temp_files(d: Path) -> list[Path]:
+    return [p for p in d.rglob("*") if ".tmp-" in p.name]
+
+
+@pytest.fixture(scope="module")
+def undisturbed(hw: HwConfig, tmp_path_factory) -> dict[str, np.ndarray]:
+    res = session(hw, tmp_path_factory.mktemp("ok"), balance_duration_s=1.0)
+    assert res.exit_code == 0
+    return res.telemetry.arrays()
+
+
+def test_can_log_and_telemetry_lost_exit_4(hw, tmp_path, monkeypatch, undisturbed) -> None:
+    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(200))
+    monkeypatch.setattr(session_mod, "write_telemetry", _enospc)
+    res = session(hw, tmp_path, balance_duration_s=1.0)
+    assert res.exit_code == EXIT_RECORDS_INCOMPLETE == 4
+    lost = res.extras["records_incomplete"]
+    assert lost[0].startswith("can.log not written (No space left on device, ")
+    assert "frames lost" in lost[0]
+    assert lost[1] == "telemetry.npz not written (No space left on device)"
+    assert sorted(p.name for p in res.run_dir.iterdir()) == ["summary.json"]
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    assert summary["records_incomplete"] == lost and summary["end"] == "completed"
+    arrays = res.telemetry.arrays()  # the loop ran exactly as without the full disk
+    assert arrays.keys() == undisturbed.keys()
+    for k, v in undisturbed.items():
+        assert np.array_equal(arrays[k], v), k
+
+
+def test_nothing_fits_not_even_the_summary(hw, tmp_path, monkeypatch) -> None:
+    import ballbot_rt.fileio as fileio
+
+    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(0))
+    real = fileio.Path.write_bytes
+    monkeypatch.setattr(
+        fileio.Path,
+        "write_bytes",
+        lambda self, data: _enospc() if ".tmp-" in self.name else real(self, data),
+    )
+    res = session(hw, tmp_path, balance_duration_s=0.3)
+    assert res.exit_code == 4
+    assert [s.split(" ")[0] for s in res.extras["records_incomplete"]] == [
+        "can.log", "telemetry.npz", "summary.json"
+    ]  # fmt: skip
+    assert list(res.run_dir.iterdir()) == []  # and no temp file
+
+
+def test_fault_wins_over_incomplete_records(hw, tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(session_mod, "write_telemetry", _enospc)
+    res = session(hw, tmp_path, balance_duration_s=2.0, faults=("silent@0.8:node=imu",))
+    assert res.exit_code == 3
+    assert res.extras["records_incomplete"] == [
+        "telemetry.npz not written (No space left on device)"
+    ]
+
+
+def test_can_logger_keeps_draining_after_a_write_error(hw, tmp_path, monkeypatch) -> None:
+    channel = "records-logger"
+    bus = open_bus(hw.can, interface="virtual", channel=channel)
+    tx = open_bus(hw.can, interface="virtual", channel=channel)
+    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(5))
+    logger = CanLogger(bus, tmp_path / "can.log", channel)
+    try:
+        for i in range(50):
+            tx.send(can.Message(arbitration_id=0x100 + i, data=b"\x01", is_extended_id=False))
+        with pytest.raises(OSError, match="No space"):
+            logger.stop()
+        assert logger.frames == 5 and logger.frames_lost == 45
+        assert bus.recv(0.0) is None  # the handle's queue was drained, not left to grow
+        assert list(tmp_path.iterdir()) == []  # the temp file is gone, no can.log
+    finally:
+        bus.shutdown()
+        tx.shutdown()

@@ -44,6 +44,7 @@ __all__ = [
     "join_negative_values",
     "parse_seed",
     "parse_xy",
+    "phase",
     "run_main",
     "run_name",
     "safe_run_name",
@@ -73,20 +74,32 @@ class StartupInterrupted(BaseException):
     does not swallow it.
     """
 
-    def __init__(self, signame: str) -> None:
+    def __init__(self, signame: str, phase: str) -> None:
         super().__init__(signame)
         self.signame = signame
+        self.phase = phase  # what it interrupted, e.g. "during start-up: nothing was started"
 
 
-_deferred: list[str] = []  # signals received while deferred (see defer_signals)
+STARTUP_PHASE = "during start-up: nothing was started"
+_phase = [STARTUP_PHASE]  # what a start-up signal interrupted (see phase)
+
+
+@contextmanager
+def phase(text: str) -> Iterator[None]:
+    """Say what a SIGINT/SIGTERM interrupts inside the block (``while planning: …``)."""
+    _phase.append(text)
+    try:
+        yield
+    finally:
+        _phase.pop()
 
 
 def _raise_startup(signum: int, _frame: Any) -> None:
-    raise StartupInterrupted(signal.Signals(signum).name)
+    raise StartupInterrupted(signal.Signals(signum).name, _phase[-1])
 
 
-def _record(signum: int, _frame: Any) -> None:
-    _deferred.append(signal.Signals(signum).name)
+def _ignore(_signum: int, _frame: Any) -> None:
+    """The run is over and being reported: a late signal changes nothing."""
 
 
 def _install(handler: Any) -> dict[int, Any]:
@@ -102,9 +115,9 @@ def _restore(previous: dict[int, Any]) -> None:
 
 @contextmanager
 def defer_signals() -> Iterator[None]:
-    """SIGINT/SIGTERM only recorded (not raised) inside the block: the run is over, its
-    summary is being printed; interrupting that helps nobody."""
-    previous = _install(_record)
+    """SIGINT/SIGTERM ignored inside the block: the run is over, its summary is being
+    printed and its exit code (3, 4) must not be lost to a late signal."""
+    previous = _install(_ignore)
     try:
         yield
     finally:
@@ -134,7 +147,7 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
         try:
             return handler(args)
         except StartupInterrupted as exc:
-            print(f"stopped by {exc.signame} during start-up: nothing was started", file=sys.stderr)
+            print(f"stopped by {exc.signame} {exc.phase}", file=sys.stderr)
             return EXIT_OK
         except BallbotError as exc:
             print(f"error: {_one_line(exc)}", file=sys.stderr)
@@ -150,7 +163,7 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
             print(f"internal error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
             return EXIT_INTERNAL
     except StartupInterrupted as exc:  # the signal came while an error was being reported
-        print(f"stopped by {exc.signame} during start-up: nothing was started", file=sys.stderr)
+        print(f"stopped by {exc.signame}", file=sys.stderr)
         return EXIT_OK
     finally:
         _restore(previous)

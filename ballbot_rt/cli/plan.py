@@ -32,6 +32,7 @@ from .common import (
     check_out_path,
     join_negative_values,
     parse_xy,
+    phase,
     run_main,
 )
 
@@ -232,10 +233,11 @@ def _cmd_static(args: argparse.Namespace) -> int:
 
     cfg = _prepare(args)
     progress = _Progress()
-    plan = plan_static(
-        cfg, args.start, args.to, method=args.method, t_f_s=args.tf, progress=progress
-    )
-    return _finish(plan, args, progress)
+    with phase("while planning: nothing was written"):
+        plan = plan_static(
+            cfg, args.start, args.to, method=args.method, t_f_s=args.tf, progress=progress
+        )
+        return _finish(plan, args, progress)
 
 
 def _cmd_waypoints(args: argparse.Namespace) -> int:
@@ -244,8 +246,9 @@ def _cmd_waypoints(args: argparse.Namespace) -> int:
     cfg = _prepare(args)
     progress = _Progress()
     vias = [Via((v[0], v[1]), (v[2], v[3])) for v in args.via]
-    plan = plan_waypoints(cfg, vias, args.to, start_xy=args.start, progress=progress)
-    return _finish(plan, args, progress)
+    with phase("while planning: nothing was written"):
+        plan = plan_waypoints(cfg, vias, args.to, start_xy=args.start, progress=progress)
+        return _finish(plan, args, progress)
 
 
 def summary(plan: Any) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from .common import (
     check_out_path,
     defer_signals,
     parse_seed,
+    phase,
     run_name,
     safe_run_name,
 )
@@ -389,14 +390,15 @@ def cmd_check(args: argparse.Namespace) -> int:
     cfg = load_config(args.hw)
     if args.sim and (args.interface or args.channel):
         raise UsageError("--sim uses an in-process virtual bus: drop --interface/--channel")
-    report = check_bus(
-        cfg,
-        duration_s=args.duration,
-        sim=args.sim,
-        send_sync=args.sync,
-        interface=args.interface,
-        channel=args.channel,
-    )
+    with phase("while listening to the bus: no report"):
+        report = check_bus(
+            cfg,
+            duration_s=args.duration,
+            sim=args.sim,
+            send_sync=args.sync,
+            interface=args.interface,
+            channel=args.channel,
+        )
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:

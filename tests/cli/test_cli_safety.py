@@ -292,3 +292,14 @@ def test_signal_in_the_first_moments_of_a_process(tmp_path: Path, sig, delay_s: 
         assert err == f"stopped by {sig.name} during start-up: nothing was started\n"
         assert not any(tmp_path.iterdir())
     assert no_temp_files(tmp_path)
+
+
+def test_signal_while_checking_the_bus_says_so(capsys, monkeypatch) -> None:
+    def listening(*_args, **_kwargs):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)  # interrupted long before
+        raise AssertionError("not interrupted")
+
+    monkeypatch.setattr("ballbot_rt.runtime.check.check_bus", listening)
+    assert call(rt_cli.main, ["check", "--sim"]) == 0
+    assert capsys.readouterr().err == "stopped by SIGINT while listening to the bus: no report\n"

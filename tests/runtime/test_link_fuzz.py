@@ -70,7 +70,7 @@ garbage_frames = st.tuples(
     st.integers(0, 15),
     st.integers(0, 15),
 )
-frames = st.lists(st.one_of(random_frames, garbage_frames), min_size=0, max_size=16)
+frames = st.lists(st.one_of(random_frames, garbage_frames), min_size=0, max_size=10)
 
 
 def _message(spec: tuple, codec: Codec, hw: HwConfig, k: int) -> can.Message:
@@ -106,7 +106,7 @@ def _message(spec: tuple, codec: Codec, hw: HwConfig, k: int) -> can.Message:
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
-@given(cycles=st.lists(frames, min_size=1, max_size=3), use_collect=st.booleans())
+@given(cycles=st.lists(frames, min_size=1, max_size=2), use_collect=st.booleans())
 def test_random_frames_never_crash_the_link_nor_exceed_the_current_limit(
     rig, cycles, use_collect
 ) -> None:

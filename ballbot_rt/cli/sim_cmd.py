@@ -22,10 +22,10 @@ from ..config import HwConfig, load_config
 from .common import EXIT_OK, bounded_float, parse_seed
 
 SIM_EPILOG = """\
-faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC;
-every kind but drive_fault also takes duration=S):
+faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC,
+0 ≤ T ≤ 86400; every kind but drive_fault also takes duration=S, 0 < S ≤ 86400):
   drop         rate=P node=all|imu|drive_x|drive_y msg=NAME   frames not sent (prob. P)
-  latency      cycles=N | ms=X node=…                           cyclic answers sent late
+  latency      cycles=N (1..1000) | ms=X (≤ 1000) node=…        cyclic answers sent late
   corrupt      rate=P node=… msg=NAME                           CRC byte flipped
   stale        node=imu lag=N                                   last frame repeated (lag=0)
                                                                 or counter N SYNCs old
@@ -33,9 +33,10 @@ every kind but drive_fault also takes duration=S):
   silent       node=imu|…|all                                   node sends nothing
   drive_fault  node=drive_x|drive_y bit=overcurrent|overtemp|encoder|undervoltage
   nan          node=imu signal=NAME value=max|min|NUMBER        raw limit / value, CRC valid
-  spoof        sender=ID msg=both|drive_x_cmd|drive_y_cmd current=A enable=0|1
-  flood        id=0x000 count=8 dlc=8                           high-priority junk per cycle
-  push         torque=30 axis=x|y duration=0.1                  torque impulse on the body
+  spoof        sender=ID msg=both|drive_x_cmd|drive_y_cmd current=A (|A| ≤ 1000) enable=0|1
+  flood        id=0x000 count=8 (≤ 1000) dlc=8                  high-priority junk per cycle
+  push         torque=30 (|τ| ≤ 10000 N·m) axis=x|y duration=0.1 (≤ 10 s)
+                                                                torque impulse on the body
 
 examples:
   ballbot-rt sim --interface socketcan --channel vcan0            # HIL peer of `run`

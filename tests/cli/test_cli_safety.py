@@ -303,3 +303,11 @@ def test_signal_while_checking_the_bus_says_so(capsys, monkeypatch) -> None:
     monkeypatch.setattr("ballbot_rt.runtime.check.check_bus", listening)
     assert call(rt_cli.main, ["check", "--sim"]) == 0
     assert capsys.readouterr().err == "stopped by SIGINT while listening to the bus: no report\n"
+
+
+def test_help_states_the_telemetry_bound_the_code_enforces() -> None:
+    from ballbot_rt.cli.run_cmd import RUN_EPILOG
+    from ballbot_rt.runtime.telemetry import MAX_TELEMETRY_BYTES, row_bytes
+
+    text = " ".join(RUN_EPILOG.split())
+    assert f"at most {MAX_TELEMETRY_BYTES >> 20} MiB of telemetry (≈ {row_bytes()} bytes" in text

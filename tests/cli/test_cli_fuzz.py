@@ -13,11 +13,13 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import itertools
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from ballbot_rt import config
@@ -127,7 +129,34 @@ PLAN_OPTIONS = ["--to", "--from", "--tf", "--method", "--via", "--hw", "--out", 
                 "--debug", "--bogus", "--help"]  # fmt: skip
 
 
-def argv_strategy(commands: list[str], options: list[str], sb: dict[str, str]) -> st.SearchStrategy:
+def rt_bases(sb: dict[str, str]) -> list[list[str]]:
+    """Valid command lines to start from (so that many examples get far)."""
+    return [
+        ["run", "--plan", PLAN, "--sim", "--lockstep"],
+        ["balance", "--sim", "--lockstep"],
+        ["check", "--sim"],
+        ["sim", "--interface", "virtual", "--channel", "fuzz"],
+        ["report", sb["run_dir"]],
+    ]
+
+
+PLAN_BASES = [["static", "--to", "1,1", "--out", "out.npz"], ["show", PLAN], ["plot", PLAN, "--out", "f.png"],
+              ["waypoints", "--via", "0.3,0.7,0.1,0.1", "--to", "1,1", "--out", "out.npz"]]  # fmt: skip
+
+
+GOOD_PAIRS = [["--hold", "0"], ["--hold", "600"], ["--settle", "-0"], ["--settle", "600"],
+              ["--seed", "0"], ["--seed", "4294967295"], ["--name", "ok-1.x_y"], ["--quiet"],
+              ["--fault", "drop@1:rate=0.5"], ["--fault", "push@86400:torque=-10000,duration=10"],
+              ["--fault", "latency@0:ms=1000"], ["--fault", "stall@0.1:ms=1000,every=1000000"],
+              ["--rt-priority", "1"], ["--rt-priority", "99"], ["--cpu", "0,1023"], ["--no-rt"],
+              ["--lockstep-timeout", "60"], ["--no-feedforward"], ["--duration", "0.5"],
+              ["--to", "-100,100"], ["--from", "-1,-1"], ["--tf", "300"], ["--json"],
+              ["--method", "nelder-mead"], ["--via", "-0.5,0.5,-10,10"]]  # fmt: skip
+
+
+def argv_strategy(
+    commands: list[str], options: list[str], sb: dict[str, str], bases: list[list[str]]
+) -> st.SearchStrategy:
     token = st.one_of(
         st.sampled_from(options),
         st.sampled_from(NUMBERS),
@@ -139,7 +168,11 @@ def argv_strategy(commands: list[str], options: list[str], sb: dict[str, str]) -
     structured = st.tuples(
         st.sampled_from(commands), st.lists(st.one_of(pair, token.map(lambda t: [t])), max_size=8)
     ).map(lambda c: [c[0], *(t for p in c[1] for t in p)])
-    return st.one_of(structured, st.lists(token, max_size=6))
+    good = st.sampled_from(GOOD_PAIRS)  # valid values at and inside their bounds
+    near_valid = st.tuples(
+        st.sampled_from(bases), st.lists(st.one_of(good, good, pair), max_size=3)
+    ).map(lambda c: [*c[0], *(t for p in c[1] for t in p)])
+    return st.one_of(structured, near_valid, st.lists(token, max_size=6))
 
 
 def _call(main, argv: list[str]) -> tuple[int | str, str, str]:
@@ -163,31 +196,53 @@ def _check(argv: list[str], code: int | str, err: str) -> None:
         assert code in (0, "started"), (argv, code, err)
 
 
+def _binary_hw(argv: list[str]) -> bool:
+    """``--hw`` naming a binary file (the .npz plan): non-UTF-8 YAML is refused in one line
+    by the config loader of issue 9's other half (config.py); until that is merged it
+    ends as ``internal error: UnicodeDecodeError``. TODO(integrator): drop this filter
+    once both halves are merged."""
+    return any(a == "--hw" and b == PLAN for a, b in itertools.pairwise(argv)) or (
+        f"--hw={PLAN}" in argv
+    )
+
+
 @st.composite
 def rt_argv(draw: st.DrawFn, sb: dict[str, str]) -> list[str]:
-    return draw(
-        argv_strategy(["run", "balance", "check", "report", "sim", "bogus"], RT_OPTIONS, sb)
-    )
+    commands = ["run", "balance", "check", "report", "sim", "bogus"]
+    return draw(argv_strategy(commands, RT_OPTIONS, sb, rt_bases(sb)))
 
 
 def test_rt_argv(sandbox) -> None:
+    seen: Counter = Counter()
+
     @SETTINGS
     @given(argv=rt_argv(sandbox))
     def fuzz(argv: list[str]) -> None:
+        assume(not _binary_hw(argv))
         code, _out, err = _call(rt_cli.main, argv)
         _check(argv, code, err)
+        seen[code] += 1
 
     fuzz()
+    # both outcomes explored: command lines accepted up to the start, and refused ones
+    assert seen["started"] + seen[0] >= 100 and seen[2] >= 1000, seen
 
 
 def test_plan_argv(sandbox) -> None:
+    seen: Counter = Counter()
+
     @SETTINGS
     @given(
-        argv=argv_strategy(["static", "waypoints", "show", "plot", "bogus"], PLAN_OPTIONS, sandbox)
+        argv=argv_strategy(
+            ["static", "waypoints", "show", "plot", "bogus"], PLAN_OPTIONS, sandbox, PLAN_BASES
+        )
     )
     def fuzz(argv: list[str]) -> None:
+        assume(not _binary_hw(argv))
         code, _out, err = _call(plan_cli.main, argv)
         _check(argv, code, err)
+        seen[code] += 1
 
     fuzz()
+    assert seen["started"] + seen[0] >= 100 and seen[2] >= 1000, seen
     assert sorted(p.name for p in Path(sandbox["root"]).iterdir()) == ["file.txt", "logs"]

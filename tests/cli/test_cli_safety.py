@@ -311,3 +311,13 @@ def test_help_states_the_telemetry_bound_the_code_enforces() -> None:
 
     text = " ".join(RUN_EPILOG.split())
     assert f"at most {MAX_TELEMETRY_BYTES >> 20} MiB of telemetry (≈ {row_bytes()} bytes" in text
+
+
+def test_fault_arguments_at_their_bounds_end_in_a_clean_fault(capsys, tmp_path: Path) -> None:
+    # The largest push the parser accepts, for as long as it accepts: a FAULT, no crash
+    # (beyond the bound the plant's arithmetic overflowed: "cannot encode NaN").
+    argv = [*BAL, "--duration", "2", "--log-dir", str(tmp_path),
+            "--fault", "push@1:torque=-10000,duration=10", "--fault", "latency@1.5:ms=1000"]  # fmt: skip
+    assert call(rt_cli.main, argv) == 3
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("FAULT at cycle") and "tilt_rate_limit" in line

@@ -127,8 +127,12 @@ def defer_signals() -> Iterator[None]:
 # --- the entry point -----------------------------------------------------------------------
 
 
+MAX_LINE_CHARS = 1000  # an error line quoting a 1 MB argument stays readable
+
+
 def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
+    line = " ".join(str(text).split())
+    return line if len(line) <= MAX_LINE_CHARS else line[: MAX_LINE_CHARS - 1] + "…"
 
 
 def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None) -> int:

@@ -39,7 +39,7 @@ def assert_refused(capsys, main, argv: list[str], needle: str, watched: Path) ->
     out, err = capsys.readouterr()
     lines = err.splitlines()
     assert code == 2, (argv, err)
-    assert len(lines) == 1, err
+    assert len(lines) == 1 and len(lines[0]) <= 1000, err
     assert needle in lines[0], (needle, lines[0])
     assert "Traceback" not in err and "internal error" not in err
     assert snapshot(watched) == before  # nothing written (no run dir, no temp file)
@@ -89,6 +89,7 @@ RT_CASES: dict[str, tuple[list[str], str]] = {
     "stall ms huge": ([*BAL, "--fault", "stall@1:ms=1e9"], "0 < X ≤ 1000"),
     "stall every zero": ([*BAL, "--fault", "stall@1:ms=1,every=0"], "1 ≤ N ≤ 1000000"),
     "fault spec 10k chars": ([*BAL, "--fault", "drop@1:" + "a" * 10000], "expected ARG=VALUE"),
+    "stall spec 10k chars": ([*BAL, "--fault", "stall@1:" + "a" * 10000], "stall@"),
     "unknown option": ([*BAL, "--speed", "3"], "unrecognized arguments"),
     "check duration huge": (["check", "--sim", "--duration", "1e9"], "--duration"),
     "check duration negative": (["check", "--sim", "--duration", "-1"], "≤ 600 s"),

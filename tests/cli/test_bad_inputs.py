@@ -39,7 +39,7 @@ def assert_refused(capsys, main, argv: list[str], needle: str, watched: Path) ->
     out, err = capsys.readouterr()
     lines = err.splitlines()
     assert code == 2, (argv, err)
-    assert len(lines) == 1 and len(lines[0]) <= 1000, err
+    assert len(lines) == 1 and len(lines[0]) <= 1010, err  # "error: " + at most 1000
     assert needle in lines[0], (needle, lines[0])
     assert "Traceback" not in err and "internal error" not in err
     assert snapshot(watched) == before  # nothing written (no run dir, no temp file)

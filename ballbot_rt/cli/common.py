@@ -143,11 +143,13 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
     (``run``, ``balance``, ``sim``) replace them with their own controlled stop.
     """
     previous = _install(_raise_startup)
+    previous_hook = threading.excepthook
     try:
         args = list(sys.argv[1:] if argv is None else argv)
         cut = args.index("--") if "--" in args else len(args)
         debug = DEBUG_FLAG in args[:cut]
         args = [a for a in args[:cut] if a != DEBUG_FLAG] + args[cut:]
+        threading.excepthook = _thread_hook(debug)
         try:
             return handler(args)
         except StartupInterrupted as exc:
@@ -170,7 +172,24 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
         print(f"stopped by {exc.signame}", file=sys.stderr)
         return EXIT_OK
     finally:
+        threading.excepthook = previous_hook
         _restore(previous)
+
+
+def _thread_hook(debug: bool) -> Callable[[Any], None]:
+    """A helper thread (simulator, logger) dying: one line too, the traceback with --debug."""
+
+    def hook(args: Any) -> None:
+        if debug:
+            traceback.print_exception(args.exc_type, args.exc_value, args.exc_traceback)
+        name = args.thread.name if args.thread is not None else "?"
+        print(
+            f"internal error in thread {name}: {args.exc_type.__name__}: "
+            f"{_one_line(args.exc_value)}",
+            file=sys.stderr,
+        )
+
+    return hook
 
 
 #: A value that argparse would take for an option because it starts with '-':

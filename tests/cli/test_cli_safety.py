@@ -321,3 +321,26 @@ def test_fault_arguments_at_their_bounds_end_in_a_clean_fault(capsys, tmp_path: 
     assert call(rt_cli.main, argv) == 3
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith("FAULT at cycle") and "tilt_rate_limit" in line
+
+
+def test_a_dying_helper_thread_is_one_line_too(capsys, monkeypatch) -> None:
+    import threading
+
+    from ballbot_rt.planner import planfile
+
+    real = planfile.load_plan
+
+    def load_with_a_dying_thread(*args, **kwargs):
+        def die():
+            raise ValueError("boom")
+
+        t = threading.Thread(target=die, name="worker")
+        t.start()
+        t.join()
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planfile, "load_plan", load_with_a_dying_thread)
+    before = threading.excepthook
+    assert call(plan_cli.main, ["show", PLAN]) == 0
+    assert capsys.readouterr().err == "internal error in thread worker: ValueError: boom\n"
+    assert threading.excepthook is before  # restored by main()

@@ -11,7 +11,6 @@ opened: one line, exit 2.
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import threading
@@ -21,13 +20,13 @@ from typing import Any
 
 from ..app.robot import load_robot_config
 from ..config import HwConfig
-from .common import EXIT_OK
+from .common import EXIT_OK, bounded_float, parse_seed
 
 SIM_EPILOG = """\
-faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC;
-every kind but drive_fault also takes duration=S):
+faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC,
+0 ≤ T ≤ 86400; every kind but drive_fault also takes duration=S, 0 < S ≤ 86400):
   drop         rate=P node=all|imu|drive_x|drive_y msg=NAME   frames not sent (prob. P)
-  latency      cycles=N | ms=X node=…                           cyclic answers sent late
+  latency      cycles=N (1..1000) | ms=X (≤ 1000) node=…        cyclic answers sent late
   corrupt      rate=P node=… msg=NAME                           CRC byte flipped
   stale        node=imu lag=N                                   last frame repeated (lag=0)
                                                                 or counter N SYNCs old
@@ -35,9 +34,10 @@ every kind but drive_fault also takes duration=S):
   silent       node=imu|…|all                                   node sends nothing
   drive_fault  node=drive_x|drive_y bit=overcurrent|overtemp|encoder|undervoltage
   nan          node=imu signal=NAME value=max|min|NUMBER        raw limit / value, CRC valid
-  spoof        sender=ID msg=both|drive_x_cmd|drive_y_cmd current=A enable=0|1
-  flood        id=0x000 count=8 dlc=8                           high-priority junk per cycle
-  push         torque=30 axis=x|y duration=0.1                  torque impulse on the body
+  spoof        sender=ID msg=both|drive_x_cmd|drive_y_cmd current=A (|A| ≤ 1000) enable=0|1
+  flood        id=0x000 count=8 (≤ 1000) dlc=8                  high-priority junk per cycle
+  push         torque=30 (|τ| ≤ 10000 N·m) axis=x|y duration=0.1 (≤ 10 s)
+                                                                torque impulse on the body
 
 examples:
   ballbot-rt sim --interface socketcan --channel vcan0            # HIL peer of `run`
@@ -45,24 +45,8 @@ examples:
 """
 
 
-def _pos_seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a seed ≥ 0, got {text!r}")
-    return v
+MAX_SIM_DURATION_S = 7 * 24 * 3600.0  # a week of wall time (threading.Timer's range)
+_duration_s = bounded_float(0.0, MAX_SIM_DURATION_S, lo_open=True)
 
 
 def add_parser(sub: Any) -> None:
@@ -95,12 +79,15 @@ def add_parser(sub: Any) -> None:
         metavar="KIND@T[:ARGS]",
         help="inject a fault (repeatable), in addition to sim.faults of the YAML",
     )
-    p.add_argument("--seed", type=_seed, metavar="N", help="random seed (default sim.seed)")
+    p.add_argument(
+        "--seed", type=parse_seed, metavar="N", help="random seed, 0 ≤ N < 2**32 (default sim.seed)"
+    )
     p.add_argument(
         "--duration",
-        type=_pos_seconds,
+        type=_duration_s,
         metavar="S",
-        help="exit after S seconds of wall time (default: until SIGINT/SIGTERM)",
+        help=f"exit after S seconds of wall time, 0 < S ≤ {MAX_SIM_DURATION_S:g} "
+        "(default: until SIGINT/SIGTERM)",
     )
     p.set_defaults(func=cmd_sim)
 

@@ -13,29 +13,58 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+RUN_FILE_MODE = 0o644  # plans, run dirs and figures are shared artefacts (mkstemp: 0600)
+
+
+class StagedFile:
+    """A file written under a temp name next to ``path`` and moved into place on commit.
+
+    The one atomic-write path of the package: :func:`atomic_path` for writers that finish
+    in one block, a ``StagedFile`` held open for a writer that streams (``can.log``).
+    """
+
+    def __init__(self, path: str | Path, *, suffix: str = "", mode: int = RUN_FILE_MODE) -> None:
+        self.path = Path(path)
+        directory = self.path.parent if str(self.path.parent) else Path(".")
+        fd, tmp = tempfile.mkstemp(prefix=f"{self.path.name}.tmp-", suffix=suffix, dir=directory)
+        self.tmp = Path(tmp)
+        try:
+            os.fchmod(fd, mode)
+        except BaseException:
+            os.close(fd)
+            self.discard()
+            raise
+        os.close(fd)
+
+    def commit(self) -> None:
+        """fsync the temp file and rename it to ``path`` (removed on failure)."""
+        try:
+            with open(self.tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.discard()
+            raise
+
+    def discard(self) -> None:
+        """Remove the temp file (no-op once committed or removed)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.tmp.unlink()
+
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, *, suffix: str = "", mode: int = 0o644) -> Iterator[Path]:
+def atomic_path(path: str | Path, *, suffix: str = "", mode: int = RUN_FILE_MODE) -> Iterator[Path]:
     """Yield a temp path next to ``path``; when the block succeeds, fsync and rename it.
 
-    ``suffix`` keeps writers that infer the format from the name (matplotlib) happy;
-    ``mode`` replaces mkstemp's 0600 (plans and run dirs are shared artefacts).
+    ``suffix`` keeps writers that infer the format from the name (matplotlib) happy.
     """
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", suffix=suffix, dir=directory)
-    tmp_path = Path(tmp)
+    staged = StagedFile(path, suffix=suffix, mode=mode)
     try:
-        os.fchmod(fd, mode)
-        os.close(fd)
-        yield tmp_path
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, path)
+        yield staged.tmp
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
+        staged.discard()
         raise
+    staged.commit()
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:

@@ -27,10 +27,10 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import itertools
+import logging
 import math
 import os
 import signal
-import sys
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -80,6 +80,7 @@ HOST_STALL_EVENTS_KEPT = 20  # summary.json host_stalls.events: the longest ones
 if TYPE_CHECKING:
     from ..sim.faults import Fault as SimFault
 
+log = logging.getLogger(__name__)
 _channel_numbers = itertools.count(1)
 
 
@@ -333,7 +334,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
     loop_time = sim_clock.view("loop") if sim_clock is not None else None
     sim_view = sim_clock.view("sim") if sim_clock is not None else None
     if profile is not None:
-        print(profile.describe(cfg), file=sys.stderr)
+        log.info("%s", profile.describe(cfg))
         cfg = profile.apply(cfg)  # the loop's values; opts.cfg (the YAML's) is recorded
     codec = Codec.from_config(cfg)
     if opts.sim:
@@ -423,7 +424,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
             steps += rtsetup.helper_threads(helpers, opts.rt.priority)
             for s in steps:
                 if not s.ok and "not requested" not in s.detail:
-                    print(f"warning: real-time set-up: {s.name} {s.detail}", file=sys.stderr)
+                    log.warning("real-time set-up: %s %s", s.name, s.detail)
         try:
             if sim_clock is not None:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)

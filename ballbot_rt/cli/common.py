@@ -9,6 +9,7 @@ traceback only with ``--debug``), 2 bad input (``error: …``, nothing written),
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import os
 import re
@@ -135,6 +136,42 @@ def _one_line(text: object) -> str:
     return line if len(line) <= MAX_LINE_CHARS else line[: MAX_LINE_CHARS - 1] + "…"
 
 
+class _StderrHandler(logging.Handler):
+    """Writes to whatever ``sys.stderr`` is at the time (tests swap it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            sys.stderr.write(self.format(record) + "\n")
+        except Exception:
+            self.handleError(record)
+
+
+class _CliFormatter(logging.Formatter):
+    """``warning: …`` / ``error: …`` lines; information as it is."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            text = f"{record.levelname.lower()}: {text}"
+        return text
+
+
+def configure_logging(level: int = logging.INFO) -> None:
+    """Diagnostics of the package (``logging.getLogger(__name__)``) to stderr, one line each.
+
+    Results go to stdout; only the package's own loggers are shown (not python-can's).
+    """
+    pkg = logging.getLogger("ballbot_rt")
+    if any(getattr(h, "_ballbot_cli", False) for h in pkg.handlers):
+        return
+    handler = _StderrHandler()
+    handler.setFormatter(_CliFormatter())
+    handler._ballbot_cli = True  # type: ignore[attr-defined]
+    pkg.addHandler(handler)
+    pkg.setLevel(level)
+    pkg.propagate = False
+
+
 def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None) -> int:
     """Call ``handler(argv)`` and map every outcome to an exit code and at most one line.
 
@@ -144,6 +181,7 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
     """
     previous = _install(_raise_startup)
     previous_hook = threading.excepthook
+    configure_logging()
     try:
         args = list(sys.argv[1:] if argv is None else argv)
         cut = args.index("--") if "--" in args else len(args)

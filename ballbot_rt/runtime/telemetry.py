@@ -22,15 +22,13 @@ import contextlib
 import io
 import json
 import math
-import os
-import tempfile
 import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..fileio import write_bytes_atomic
+from ..fileio import StagedFile, write_bytes_atomic
 from .states import State
 
 TELEMETRY_SCHEMA = "ballbot-telemetry/1"
@@ -189,14 +187,14 @@ class CanLogger:
 
         self.path = path
         self._bus = bus
-        fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.tmp-", dir=path.parent)
-        os.close(fd)
-        self._tmp = Path(tmp)
+        # The same atomic path (and permissions) as telemetry.npz and summary.json.
+        self._staged = StagedFile(path)
+        self._tmp = self._staged.tmp
         try:
             # candump lines are "(ts) CHANNEL ID#DATA": the channel must be one word.
             self._writer = can.CanutilsLogWriter(self._tmp, channel=channel_name.replace(" ", "_"))
         except BaseException:
-            self._tmp.unlink(missing_ok=True)
+            self._staged.discard()
             raise
         self.frames = 0
         self.frames_lost = 0
@@ -229,7 +227,7 @@ class CanLogger:
         """Close the writer whatever state its file is in and remove the temp file."""
         with contextlib.suppress(Exception):
             self._writer.stop()
-        self._tmp.unlink(missing_ok=True)
+        self._staged.discard()
 
     def _run(self) -> None:
         # Batches: wake every BATCH_S and write everything queued since. Waking per frame
@@ -254,9 +252,7 @@ class CanLogger:
             if self.write_error is not None:
                 raise self.write_error
             self._writer.stop()
-            with open(self._tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            os.replace(self._tmp, self.path)
+            self._staged.commit()
         except BaseException:
             self._discard()
             raise

@@ -70,11 +70,14 @@ class Limits:
 
     @property
     def max_torque_nm(self) -> float:
+        """Largest torque per axis [N·m] (max_current_a · torque_per_amp_nm)."""
         return self.max_current_a * self.torque_per_amp_nm
 
 
 @dataclass(frozen=True, kw_only=True)
 class PidGains:
+    """Gains of one PID loop of the cascade (``control.balance`` or ``control.tracking``)."""
+
     # Signs: the cascade's convention makes every gain ≥ 0 (a negative one is positive
     # feedback); the closed-loop check at load catches the unstable magnitudes.
     kp: float = _f(ge=0.0)
@@ -91,6 +94,8 @@ class PidGains:
 
 @dataclass(frozen=True, kw_only=True)
 class ControlConfig:
+    """``control:``: loop rate [Hz], PID gains, saturations, slew, friction compensation."""
+
     rate_hz: float = _f(ge=10.0, le=MAX_RATE_HZ)
     balance: PidGains = _f()  # inner loop: e = ℓ sin φ_d − ℓ sin φ → torque [N·m per m]
     tracking: PidGains = _f()  # outer loop: θ_p − θ → φ_c [rad per rad]
@@ -106,11 +111,14 @@ class ControlConfig:
 
     @property
     def period_s(self) -> float:
+        """Control period [s] (1 / rate_hz)."""
         return 1.0 / self.rate_hz
 
 
 @dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
+    """``safety:``: fault thresholds, arming and stop timing (units in the names)."""
+
     # Every threshold is finite and physically bounded: a limit the sensors cannot report
     # or a window longer than the robot takes to fall switches the check off.
     tilt_limit_deg: float = _f(gt=0.0, le=45.0)  # and ≤ sensor_max_angle_deg
@@ -137,6 +145,8 @@ class SafetyConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class CanConfig:
+    """``can:``: interface, channel, bit rate [bit/s], DBC, node and CAN ids, heartbeat [s]."""
+
     interface: str = _f(choices=("socketcan", "virtual"))
     channel: str = _f()
     bitrate: int = _f(default=1_000_000, ge=10_000, le=1_000_000)  # + the bus-load check
@@ -151,12 +161,15 @@ class CanConfig:
     )  # E2E: > this lost in between = wrong sequence
 
     def dbc_path(self, yaml_path: Path) -> Path:
+        """DBC file path; a relative ``dbc`` is resolved against the YAML file's folder."""
         p = Path(self.dbc)
         return p if p.is_absolute() else (yaml_path.parent / p)
 
 
 @dataclass(frozen=True, kw_only=True)
 class DriveConfig:
+    """``drive:``: encoder counts per ball revolution, watchdog [s], current lag [s]."""
+
     encoder_counts_per_rev: int = _f(gt=0, le=1 << 30)  # of the ball, after gearing
     # drive disables itself after this without valid commands
     watchdog_s: float = _f(gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
@@ -165,6 +178,8 @@ class DriveConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class FaultSpec:
+    """One ``sim.faults`` entry: its kind, start time ``at_s`` [s] and arguments."""
+
     kind: str = _f()
     at_s: float = _f(default=0.0, ge=0.0, le=86400.0)
     args: dict[str, Any] = _f(default={})
@@ -172,6 +187,8 @@ class FaultSpec:
 
 @dataclass(frozen=True, kw_only=True)
 class SimConfig:
+    """``sim:``: integration, friction, IMU errors, plant mismatch, initial tilt [°], faults."""
+
     substeps: int = _f(default=4, ge=1, le=1000)  # integrator sub-steps per control period
     seed: int = _f(default=0, ge=0, le=2**63 - 1)
     friction: bool = _f(default=True)
@@ -191,6 +208,8 @@ class SimConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class HwConfig:
+    """The whole hardware YAML, one field per section, and the file it was loaded from."""
+
     model: ModelParams
     limits: Limits
     control: ControlConfig
@@ -202,6 +221,7 @@ class HwConfig:
 
     @property
     def dbc_path(self) -> Path:
+        """DBC file path, resolved against the YAML file this config came from."""
         return self.can.dbc_path(Path(self.source))
 
 

@@ -62,9 +62,11 @@ class ModelParams:
         )
 
     def frictionless(self) -> ModelParams:
+        """A copy with both friction terms (D_c, D_v) zero."""
         return self.scaled(friction=0.0)
 
     def as_dict(self) -> dict[str, float]:
+        """Field name → value (SI units, as the names say)."""
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
 
 

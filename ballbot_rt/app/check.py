@@ -35,6 +35,7 @@ def check_bus(
     interface: str | None = None,
     channel: str | None = None,
 ) -> dict[str, Any]:
+    """Listen to the bus ``duration_s`` [s]: node and message rates [Hz], E2E errors, verdict."""
     codec = Codec.from_config(cfg)
     if sim:
         interface, channel = "virtual", f"ballbot-check-{id(cfg)}-{time.monotonic_ns()}"
@@ -171,6 +172,7 @@ def check_bus(
 
 
 def format_check(r: dict[str, Any]) -> str:
+    """check_bus's report as a text table (rates in Hz) ending in an OK / NOT OK verdict."""
     lines = [
         f"{r['interface']} {r['channel']}: listened {r['duration_s']:g} s"
         + (" (sending SYNC)" if r["sync_sent"] else ""),

@@ -62,6 +62,8 @@ PLANE_NEEDED = ("phi", "phi_ref", "theta", "theta_ref", "pos", "pos_ref", "curre
 
 @dataclass
 class RunData:
+    """A loaded run dir: its telemetry arrays, their meta and summary.json."""
+
     run_dir: Path
     arrays: dict[str, np.ndarray]
     meta: dict[str, Any]
@@ -174,6 +176,7 @@ def _short(v: Any) -> str:
 
 
 def plot_run(run: RunData, png: Path) -> None:
+    """Write the run's overview figure (3×2 panels against time [s]) to ``png``, atomically."""
     try:
         import matplotlib
 

@@ -152,6 +152,8 @@ SIM_INPROCESS = SafetyProfile(
 
 @dataclass
 class SessionOptions:
+    """What a session runs: config, run spec, mode, bus or simulator, faults, logging."""
+
     cfg: HwConfig
     spec: RunSpec
     mode: str = "run"  # "run" (plan) or "balance"
@@ -174,6 +176,8 @@ class SessionOptions:
 
 @dataclass
 class SessionResult:
+    """A finished session: its run dir, summary, loop result and exit code."""
+
     run_dir: Path
     summary: dict[str, Any]
     result: RunResult
@@ -231,6 +235,7 @@ def split_faults(
 
 
 def make_run_dir(log_dir: Path | str, name: str) -> Path:
+    """Create and return a fresh ``<log_dir>/<YYYYmmdd-HHMMSS>-<name>[-n]`` directory."""
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -318,6 +323,7 @@ def _serve(robot: Any, stop: threading.Event, clock: SimTimeView | None) -> None
 
 
 def run_session(opts: SessionOptions) -> SessionResult:
+    """Run one controller session (real bus or simulated) and write its run dir."""
     cfg = opts.cfg
     spec = opts.spec
     if spec.plan is not None and opts.plan_path is None and spec.plan.source:
@@ -539,6 +545,7 @@ def build_summary(
     robot: Any,
     channel: str | None,
 ) -> dict[str, Any]:
+    """summary.json's dict: outcome, errors [m], tilt [°], current [A], timing [µs], bus load."""
     cfg = opts.cfg
     spec = opts.spec
     a = tel.arrays()

@@ -62,6 +62,7 @@ class ArgumentParser(argparse.ArgumentParser):
     """argparse that reports usage errors as one line and exit code 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
+        """Exit 2 with one ``prog: error: …`` line on stderr (argparse override)."""
         self.exit(EXIT_USAGE, f"{self.prog}: error: {_one_line(message)}\n")
 
 

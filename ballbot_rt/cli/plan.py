@@ -73,6 +73,7 @@ _FROM_HELP = "start [m] (default 0,0)"
 
 
 def build_parser() -> ArgumentParser:
+    """The ``ballbot-plan`` parser: static, waypoints, show and plot."""
     parser = ArgumentParser(
         prog="ballbot-plan",
         description="Plan ballbot body-angle trajectories (ICRA 2009, §IV–V) and inspect plans.",
@@ -325,6 +326,7 @@ def _main(argv: Sequence[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``ballbot-plan`` entry point; returns the exit code."""
     return run_main(_main, argv)
 
 

@@ -20,6 +20,7 @@ NUMBER_OPTIONS = frozenset(
 
 
 def build_parser() -> ArgumentParser:
+    """The ``ballbot-rt`` parser, one subcommand per module of SUBCOMMAND_MODULES."""
     import importlib
 
     parser = ArgumentParser(
@@ -45,6 +46,7 @@ def _main(argv: Sequence[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``ballbot-rt`` entry point; returns the exit code."""
     return run_main(_main, argv)
 
 

@@ -169,6 +169,7 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(sub: Any) -> None:
+    """Add the ``run``, ``balance``, ``check`` and ``report`` subcommands to ``sub``."""
     run = sub.add_parser(
         "run",
         help="execute a plan: arm, balance, track, hold, stop",
@@ -253,10 +254,12 @@ def add_parser(sub: Any) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """``ballbot-rt run``: execute a plan; returns the exit code."""
     return _run_or_balance(args, mode="run")
 
 
 def cmd_balance(args: argparse.Namespace) -> int:
+    """``ballbot-rt balance``: station keeping without a plan; returns the exit code."""
     return _run_or_balance(args, mode="balance")
 
 
@@ -358,6 +361,7 @@ def _fmt(v: Any, fmt: str, unit: str = "") -> str:
 
 
 def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
+    """A summary as text: errors [m], tilt [°], current [A], timing [µs], bus load [%]."""
     from ..app.session import host_stall_lines
 
     timing = s["timing_us"]
@@ -388,6 +392,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    """``ballbot-rt check``: listen to the bus, print the report; exit 0 if OK, else 3."""
     from ..app.check import check_bus, format_check
 
     cfg = load_robot_config(args.hw)
@@ -413,6 +418,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    """``ballbot-rt report``: print a run dir's summary (text or JSON), optionally plot it."""
     from ..app.report import RunData, load_run_telemetry, load_summary, plot_run
 
     summary = load_summary(args.run_dir)  # a damaged run dir: one line, exit 2

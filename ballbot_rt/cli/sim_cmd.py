@@ -50,6 +50,7 @@ _duration_s = bounded_float(0.0, MAX_SIM_DURATION_S, lo_open=True)
 
 
 def add_parser(sub: Any) -> None:
+    """Add the ``sim`` subcommand to ``sub``."""
     p = sub.add_parser(
         "sim",
         help="CAN plant simulator: the IMU and drive nodes of the ballbot",
@@ -143,6 +144,7 @@ def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    """``ballbot-rt sim``: simulate the nodes until a signal or ``--duration``; exit code."""
     stop = threading.Event()
     # Handlers first: a signal at any point from here on is a clean stop (exit 0).
     with _stop_on_signals(stop):

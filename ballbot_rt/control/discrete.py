@@ -38,6 +38,7 @@ class DiscretePlant:
 
     @property
     def n(self) -> int:
+        """State dimension (rows of A)."""
         return self.A.shape[0]
 
 
@@ -202,6 +203,7 @@ def closed_loop_matrix(
 def closed_loop_eigenvalues(
     plant: DiscretePlant, ctrl: DiscreteController, input_gain: complex = 1.0
 ) -> np.ndarray:
+    """Eigenvalues of closed_loop_matrix (stable: all |λ| < 1)."""
     return np.linalg.eigvals(closed_loop_matrix(plant, ctrl, input_gain))
 
 

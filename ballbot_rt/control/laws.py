@@ -93,10 +93,12 @@ class ControlParams:
 
     @property
     def dt_s(self) -> float:
+        """Control period [s] (1 / rate_hz)."""
         return 1.0 / self.rate_hz
 
     @property
     def torque_limit_nm(self) -> float:
+        """Torque at the current limit [N·m] (current_limit_a · torque_per_amp_nm)."""
         return self.current_limit_a * self.torque_per_amp_nm
 
     @classmethod
@@ -125,6 +127,7 @@ class ControlParams:
         )
 
     def with_gains(self, balance: PidGains, tracking: PidGains) -> ControlParams:
+        """A copy with other balance and tracking PID gains."""
         return dataclasses.replace(self, balance=balance, tracking=tracking)
 
 
@@ -297,5 +300,6 @@ class BallbotController:
         self.planes = (self.x, self.y)
 
     def reset(self, current_x_a: float = 0.0, current_y_a: float = 0.0) -> None:
+        """Reset both planes; each slew limit starts from its drive's current [A]."""
         self.x.reset(current_x_a)
         self.y.reset(current_y_a)

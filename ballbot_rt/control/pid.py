@@ -105,6 +105,7 @@ class Pid:
 
     @property
     def derivative_on(self) -> str:
+        """What the D-term differentiates: ``"error"`` or ``"measurement"``."""
         return "error" if self._on_error else "measurement"
 
     @property

@@ -115,6 +115,7 @@ class StateFeedback:
     k_int: float = 0.0
 
     def as_array(self) -> np.ndarray:
+        """[k_theta, k_phi, k_dtheta, k_dphi, k_int] (units as in the class docstring)."""
         return np.array([self.k_theta, self.k_phi, self.k_dtheta, self.k_dphi, self.k_int])
 
 
@@ -202,13 +203,16 @@ class Margins:
 
     @property
     def gain_margin_low_db(self) -> float:
+        """Lower gain margin [dB] (−inf if there is none)."""
         return 20.0 * math.log10(self.gain_margin_low) if self.gain_margin_low > 0 else -math.inf
 
     @property
     def gain_margin_high_db(self) -> float:
+        """Upper gain margin [dB] (inf if there is none)."""
         return 20.0 * math.log10(self.gain_margin_high)
 
     def as_dict(self) -> dict[str, object]:
+        """The fields as a dict, plus both gain margins in dB."""
         d = dataclasses.asdict(self)
         d["gain_margin_low_db"] = self.gain_margin_low_db
         d["gain_margin_high_db"] = self.gain_margin_high_db

@@ -43,6 +43,7 @@ class PlaneReference:
     tau_ff: np.ndarray
 
     def position_m(self, model: ModelParams) -> np.ndarray:
+        """Planned floor position per row, r (θ + φ) [m]."""
         return model.r_ball_m * (self.theta + self.phi)
 
 
@@ -126,10 +127,12 @@ class PlaneRun:
 
     @property
     def peak_current_a(self) -> float:
+        """Peak |current command| along the run [A]."""
         return float(np.max(np.abs(self.current_a)))
 
     @property
     def tracking_error_m(self) -> np.ndarray:
+        """Position minus planned position per row [m]."""
         return self.pos_m - self.pos_ref_m
 
 

@@ -75,6 +75,7 @@ class Weights:
     w4: float = 0.5
 
     def as_dict(self) -> dict[str, float]:
+        """The weights w1..w4 by name (units in the class docstring)."""
         return {"w1": self.w1, "w2": self.w2, "w3": self.w3, "w4": self.w4}
 
 
@@ -106,6 +107,7 @@ class Segment:
     planes: tuple[Eq12, Eq12]
 
     def as_dict(self) -> dict[str, object]:
+        """JSON-ready form: t_f_s [s] and each plane's Eq. 12 parameters (units in the keys)."""
         return {
             "t_f_s": self.t_f_s,
             "planes": [
@@ -243,6 +245,8 @@ def solve_plane(
 
 @dataclass(frozen=True)
 class Peaks:
+    """Peaks along a segment: tilt [rad], current per axis [A], floor speed [m/s]."""
+
     tilt_rad: float  # max of the tilt norm √(φx² + φy²)
     current_a: tuple[float, float]  # max |τ| / torque_per_amp per axis, Eq. 14
     speed_mps: float  # max floor speed norm
@@ -397,11 +401,13 @@ class ExactSegment:
         return total
 
     def peaks(self, seg: Segment, limits: Limits) -> Peaks:
+        """Peaks of ``seg`` on CHECK_INTERVALS + 1 uniform samples of [0, t_f]."""
         t = np.linspace(0.0, seg.t_f_s, CHECK_INTERVALS + 1)
         return peaks_on(self.p, seg, t, self.start, limits)
 
 
 def peaks_on(p: ModelParams, seg: Segment, t: np.ndarray, start: Boundary, limits: Limits) -> Peaks:
+    """Peaks of ``seg`` from ``start``, sampled at the times ``t`` [s]."""
     phi = np.empty((t.size, 2))
     vel = np.empty((t.size, 2))
     tau = np.empty((t.size, 2))
@@ -507,6 +513,7 @@ def _respect_limits(ex: ExactSegment, T: float, limits: Limits) -> float:
 
 
 def limit_message(pk: Peaks, limits: Limits, T: float) -> str:
+    """Error text for duration ``T`` [s]: peak tilt [°], current [A], speed [m/s] vs limits."""
     return (
         f"t_f = {T:.3f} s violates the limits: peak tilt {math.degrees(pk.tilt_rad):.2f}° "
         f"(limits.max_tilt_deg {limits.max_tilt_deg}), peak current "

@@ -109,17 +109,21 @@ class Plan:
 
     @property
     def rate_hz(self) -> float:
+        """Sample rate of the table [Hz] (meta ``rate_hz``)."""
         return float(self.meta["rate_hz"])
 
     @property
     def t_f_s(self) -> float:
+        """Planned duration t_f [s] (meta ``t_f``)."""
         return float(self.meta["t_f"])
 
     @property
     def n_rows(self) -> int:
+        """Number of rows (samples) of the table."""
         return int(self.t.shape[0])
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """``t`` and every column by name (the read-only arrays themselves)."""
         return {name: getattr(self, name) for name in ("t", *COLUMNS)}
 
 

@@ -75,14 +75,17 @@ class SignalSpec:
 
     @property
     def minimum(self) -> float:
+        """Smallest physical value the signal carries (in its ``unit``)."""
         return self.raw_min * self.scale + self.offset
 
     @property
     def maximum(self) -> float:
+        """Largest physical value the signal carries (in its ``unit``)."""
         return self.raw_max * self.scale + self.offset
 
     @property
     def resolution(self) -> float:
+        """Physical value of one raw step (in its ``unit``; the scale)."""
         return self.scale
 
 

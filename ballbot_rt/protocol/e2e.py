@@ -25,6 +25,8 @@ _COUNTER_MASK = 0xF
 
 
 class E2EStatus(enum.IntEnum):
+    """E2EReceiver.check's verdict on one frame."""
+
     OK = 0
     REPEATED = 1  # same counter as the last accepted frame (stale / duplicate)
     OK_SOME_LOST = 2  # accepted, 1..max_delta_counter−1 frames lost in between
@@ -61,6 +63,7 @@ class E2EReceiver:
         self.lost = 0
 
     def check(self, crc_ok: bool, counter: int, sender: int) -> E2EStatus:
+        """Classify a frame by CRC, sender, then counter; OK / OK_SOME_LOST accept it."""
         if not crc_ok:
             return E2EStatus.CRC_ERROR
         if sender != self.expected_sender:

@@ -34,6 +34,7 @@ class InProcessBus(_virtual.VirtualBus):
             self.queue = fast  # type: ignore[assignment]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """python-can ``send``: a copy of ``msg`` per receiver; ``timeout`` [s] on a full queue."""
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
         own = self.queue

@@ -130,10 +130,12 @@ class CycleFrames:
 
     @property
     def all_fresh(self) -> bool:
+        """True if every cyclic answer frame of this cycle has arrived."""
         return self.fresh_mask == _ALL_FRESH
 
     @property
     def frames_missing(self) -> int:
+        """Number of this cycle's cyclic answer frames not received."""
         return _N_ANSWERS - self.fresh_mask.bit_count()
 
 
@@ -220,19 +222,23 @@ class ControllerLink:
         self._t = t
 
     def send_sync(self) -> None:
+        """Send SYNC with the current sync counter."""
         self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
 
     def send_commands(self, current_x_a: float, current_y_a: float, enable: bool) -> None:
+        """Send both drive current commands [A] and the enable bit, with the SYNC counter."""
         en = 1 if enable else 0
         c = self.sync_counter
         self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
         self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
 
     def send_heartbeat(self, node_state: int) -> None:
+        """Send the controller's heartbeat with ``node_state`` (a NodeState value)."""
         self._hb_counter = next_counter(self._hb_counter)
         self._put(self._msg_hb, self._hb.encode(self._hb_counter, self.node_id, node_state))
 
     def send_estop(self, reason: int) -> None:
+        """Send an E-stop frame with the ``reason`` code."""
         self._estop_counter = next_counter(self._estop_counter)
         self._put(self._msg_estop, self._estop.encode(self._estop_counter, self.node_id, reason))
 

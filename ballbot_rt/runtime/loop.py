@@ -72,6 +72,7 @@ class MonotonicClock:
 
     @staticmethod
     def sleep_until_ns(deadline_ns: int) -> None:
+        """Sleep until the monotonic clock reaches ``deadline_ns`` [ns]."""
         while True:
             remaining = deadline_ns - time.monotonic_ns()
             if remaining <= 0:
@@ -322,14 +323,17 @@ class SimulatedClock:
         self.cost_ns = cost_ns  # added on every reading: models the loop's own work
 
     def now_ns(self) -> int:
+        """Simulated time [ns]; each reading first adds ``cost_ns``."""
         self.t_ns += self.cost_ns
         return self.t_ns
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
+        """Jump to ``deadline_ns`` [ns] if it is later (no real wait)."""
         if deadline_ns > self.t_ns:
             self.t_ns = deadline_ns
 
     def stall_ns(self, duration_ns: int) -> None:
+        """Advance simulated time by ``duration_ns`` [ns]."""
         self.t_ns += duration_ns
 
 
@@ -371,11 +375,14 @@ class RunSpec:
         return s.arm_timeout_s + work + s.stop_ramp_s + ARM_MARGIN_S
 
     def capacity(self, cfg: HwConfig) -> int:
+        """Telemetry rows to preallocate: duration_s · rate_hz plus linger and slack."""
         return math.ceil(self.duration_s(cfg) * cfg.control.rate_hz) + 4 * LINGER_CYCLES + 16
 
 
 @dataclass
 class RunResult:
+    """How a loop run ended: cycles, final state, fault, overruns, wall time [s]."""
+
     cycles: int
     state: State
     end_reason: str  # "completed", "SIGINT", "SIGTERM", "fault", "internal_error"

@@ -39,11 +39,14 @@ MCL_FUTURE = 2
 
 @dataclass(frozen=True)
 class RtStep:
+    """One real-time set-up step: its name, whether it took effect, and detail."""
+
     name: str
     ok: bool
     detail: str
 
     def as_dict(self) -> dict[str, object]:
+        """The step as a dict (for summary.json ``rt_setup``)."""
         return asdict(self)
 
 

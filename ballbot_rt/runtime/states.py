@@ -20,6 +20,8 @@ from .reasons import Fault, FaultReason
 
 
 class State(enum.IntEnum):
+    """Controller states: INIT → ARMED → BALANCE → TRACK → HOLD → STOP, or FAULT."""
+
     INIT = 0
     ARMED = 1
     BALANCE = 2
@@ -184,6 +186,7 @@ class StateMachine:
 
     @property
     def drives_enabled(self) -> bool:
+        """True if the drives are enabled: not INIT or FAULT, nor STOP once done."""
         st = self.state
         if st is State.FAULT or st is State.INIT:
             return False
@@ -193,6 +196,7 @@ class StateMachine:
 
     @property
     def balancing(self) -> bool:
+        """True in BALANCE, TRACK, HOLD or STOP (BALANCING_STATES)."""
         return self.state in BALANCING_STATES
 
     def _enter(self, state: State, t: float) -> None:

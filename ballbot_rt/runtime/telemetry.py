@@ -123,6 +123,7 @@ class Telemetry:
 
 
 def column_docs() -> dict[str, str]:
+    """Telemetry column name → its description (units included)."""
     return {k: v[1] for k, v in {**SCALAR_COLUMNS, **PLANE_COLUMNS}.items()}
 
 
@@ -130,12 +131,14 @@ def column_docs() -> dict[str, str]:
 
 
 def write_telemetry(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """Write ``arrays`` and the JSON ``meta`` to one .npz, atomically."""
     buf = io.BytesIO()
     np.savez(buf, **arrays, meta=np.array(json.dumps(meta, sort_keys=True)))
     write_bytes_atomic(path, buf.getvalue())
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """Write ``summary`` as sorted, indented JSON (no NaN), atomically."""
     text = json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
     write_bytes_atomic(path, text.encode("utf-8"))
 
@@ -206,6 +209,7 @@ class CanLogger:
 
     @property
     def native_id(self) -> int | None:
+        """OS thread id of the logger thread (None if it has not started)."""
         return self._thread.native_id
 
     def _pump(self) -> None:
@@ -262,6 +266,7 @@ class CanLogger:
 
 
 def percentiles_us(values_ns: np.ndarray) -> dict[str, float | None]:
+    """p50, p99 and max of ``values_ns`` in µs (all None if empty)."""
     if values_ns.size == 0:
         return {"p50": None, "p99": None, "max": None}
     v = values_ns.astype(np.float64) / 1e3
@@ -273,4 +278,5 @@ def percentiles_us(values_ns: np.ndarray) -> dict[str, float | None]:
 
 
 def state_durations(state: np.ndarray, period_s: float) -> dict[str, float]:
+    """Time in each State [s]: its number of cycles × ``period_s``."""
     return {s.name: float(np.count_nonzero(state == s.value) * period_s) for s in State}

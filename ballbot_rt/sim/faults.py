@@ -283,6 +283,7 @@ class Fault:
     key: str = ""
 
     def active(self, t_s: float) -> bool:
+        """True while ``at_s ≤ t_s < until_s`` (times [s])."""
         return self.at_s <= t_s < self.until_s
 
     def error(self, problem: str, arg: str | None = None) -> BallbotError:

@@ -91,16 +91,19 @@ class DriveNode:
 
     @property
     def fault_flags(self) -> DriveFault:
+        """The fault bits as DriveFault flags."""
         return DriveFault(self.faults)
 
     @property
     def state(self) -> DriveState:
+        """FAULT on any fault bit or a fall, else ENABLED or DISABLED."""
         if self.faults or self.fallen:
             return DriveState.FAULT
         return DriveState.ENABLED if self.enabled else DriveState.DISABLED
 
     @property
     def node_state(self) -> NodeState:
+        """Heartbeat node state: FAULT if the drive is in FAULT, else OPERATIONAL."""
         return NodeState.FAULT if self.state == DriveState.FAULT else NodeState.OPERATIONAL
 
 
@@ -233,6 +236,7 @@ class SimulatedRobot:
 
     @property
     def fallen(self) -> bool:
+        """True once a body angle has reached ±``sim.fall_tilt_deg`` (the robot fell)."""
         return self.plant.fallen
 
     def poll(self, timeout_s: float = 0.0) -> int:

@@ -81,6 +81,7 @@ class PlantSpec:
 
     @classmethod
     def from_config(cls, cfg: HwConfig) -> PlantSpec:
+        """From the config: mass/inertia/friction scaled, sub-step period_s / substeps [s]."""
         sim = cfg.sim
         model = cfg.model.scaled(
             mass=sim.mass_scale, inertia=sim.inertia_scale, friction=sim.friction_scale
@@ -159,6 +160,7 @@ class Plant:
 
     @classmethod
     def from_config(cls, cfg: HwConfig) -> Plant:
+        """A plant per the config, starting at ``sim.initial_tilt_deg``."""
         tilt = [math.radians(v) for v in cfg.sim.initial_tilt_deg]
         return cls(PlantSpec.from_config(cfg), tilt)
 
@@ -166,10 +168,12 @@ class Plant:
 
     @property
     def t_s(self) -> float:
+        """Simulated time [s]: sub-steps integrated × h."""
         return self.steps * self._h
 
     @property
     def substep_s(self) -> float:
+        """Integration sub-step h [s]."""
         return self._h
 
     def set_current(self, axis: int, current_a: float) -> None:
@@ -188,6 +192,7 @@ class Plant:
     # --- integration ----------------------------------------------------------------
 
     def advance(self, n_substeps: int) -> None:
+        """Integrate ``n_substeps`` sub-steps of h [s] each."""
         step = self.step
         for _ in range(n_substeps):
             step()
@@ -552,6 +557,7 @@ class ImuModel:
 
     @classmethod
     def from_config(cls, cfg: HwConfig, rng: np.random.Generator) -> ImuModel:
+        """IMU noise and bias [rad, rad/s], latency [cycles] from ``sim:``, drawing on ``rng``."""
         sim = cfg.sim
         return cls(
             rng,

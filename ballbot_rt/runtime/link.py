@@ -44,7 +44,7 @@ from ..config import HwConfig
 from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
-from ..protocol.schedule import CONTROLLER, cycle_counter, next_counter
+from ..protocol.schedule import CONTROLLER, COUNTER_MASK
 
 # The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y —
 # validated against the DBC) index ``CycleFrames.fresh`` and the telemetry's valid_mask.
@@ -218,7 +218,7 @@ class ControllerLink:
         f.estop_sender = -1
         f.tx_errors = 0
         f.unknown_frames = 0
-        self.sync_counter = cycle_counter(cycle)
+        self.sync_counter = cycle & COUNTER_MASK  # schedule.cycle_counter, inlined
         self._t = t
 
     def send_sync(self) -> None:
@@ -234,12 +234,12 @@ class ControllerLink:
 
     def send_heartbeat(self, node_state: int) -> None:
         """Send the controller's heartbeat with ``node_state`` (a NodeState value)."""
-        self._hb_counter = next_counter(self._hb_counter)
+        self._hb_counter = (self._hb_counter + 1) & COUNTER_MASK
         self._put(self._msg_hb, self._hb.encode(self._hb_counter, self.node_id, node_state))
 
     def send_estop(self, reason: int) -> None:
         """Send an E-stop frame with the ``reason`` code."""
-        self._estop_counter = next_counter(self._estop_counter)
+        self._estop_counter = (self._estop_counter + 1) & COUNTER_MASK
         self._put(self._msg_estop, self._estop.encode(self._estop_counter, self.node_id, reason))
 
     def _put(self, msg: can.Message, data: bytes) -> None:

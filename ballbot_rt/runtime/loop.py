@@ -511,6 +511,18 @@ class ControlLoop:
         capacity = self.telemetry.capacity
         col_skipped = self._col_skipped
         f = link.frames
+        ref = self.ref
+        r_ball = self._r_ball_m
+        rate_hz = self._rate_hz
+        safety_check = self.safety.check
+        control, record, step_state = self._control, self._record, self._step_state
+        poll = self.poll
+        lockstep_wait_ns = int(spec.lockstep_timeout_s * 1e9)
+        hb_every = self._hb_every
+        rows = self._rows
+        last_row = self._plan_rows - 1
+        TRACK, FAULT = State.TRACK, State.FAULT
+        col_late, col_collect, col_compute = self._col_late, self._col_collect, self._col_compute
         overrun = False
         overruns = 0
         skipped_total = 0
@@ -536,26 +548,41 @@ class ControlLoop:
                     sm.request_stop(t, self.stop_request)
 
                 # --- read: SYNC and the cycle's frames -------------------------------------
-                self._read(k, t, deadline_ns + sensor_ns)
+                link.begin_cycle(k, t)
+                link.send_sync()
+                try:
+                    if poll is not None:  # the in-process simulator answers now
+                        poll()
+                        link.drain()
+                    elif lockstep:
+                        link.collect(now_ns() + lockstep_wait_ns, now_ns)
+                    else:
+                        link.collect(deadline_ns + sensor_ns, now_ns)
+                except can.CanError as exc:
+                    self._fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
                 t_in = 0 if lockstep else now_ns()
 
                 # --- measurements and the reference -----------------------------------------
-                r_ball = self._r_ball_m
                 if not self._have_origin and f.fresh_mask == 0b1111:
                     self._set_origin(f)
-                pos_x = r_ball * (f.theta_x + f.phi_x) - self._origin_x
-                pos_y = r_ball * (f.theta_y + f.phi_y) - self._origin_y
-                if sm.state is State.TRACK:
-                    i = int((t - self._t_track) * self._rate_hz + 0.5)
-                    self._plan_row(i if i < self._plan_rows else self._plan_rows - 1)
-                ref = self.ref
-                pos_ref_x = r_ball * (ref.th_x + ref.phi_x) - self._origin_x
-                pos_ref_y = r_ball * (ref.th_y + ref.phi_y) - self._origin_y
+                origin_x, origin_y = self._origin_x, self._origin_y
+                pos_x = r_ball * (f.theta_x + f.phi_x) - origin_x
+                pos_y = r_ball * (f.theta_y + f.phi_y) - origin_y
+                if sm.state is TRACK:  # the plan row of this cycle (θ relative to its start)
+                    i = int((t - self._t_track) * rate_hz + 0.5)
+                    (
+                        ref.phi_x, ref.phi_y, ref.dphi_x, ref.dphi_y, th_x, th_y,
+                        ref.dth_x, ref.dth_y, ref.tau_x, ref.tau_y,
+                    ) = rows[i if i < last_row else last_row]  # fmt: skip
+                    ref.th_x = ref.th0_x + th_x
+                    ref.th_y = ref.th0_y + th_y
+                pos_ref_x = r_ball * (ref.th_x + ref.phi_x) - origin_x
+                pos_ref_y = r_ball * (ref.th_y + ref.phi_y) - origin_y
                 track_err = math.hypot(pos_x - pos_ref_x, pos_y - pos_ref_y)
 
                 # --- safety, then the state machine ----------------------------------------
-                if sm.state is not State.FAULT and self._linger < 0:
-                    fault = self.safety.check(
+                if sm.state is not FAULT and self._linger < 0:
+                    fault = safety_check(
                         t, sm.state, f, overrun=overrun, tracking_error_m=track_err
                     )
                     if fault is None and f.tx_errors >= 2:
@@ -564,25 +591,31 @@ class ControlLoop:
                         )
                     if fault is not None:
                         self._fault(k, fault)
-                if sm.state is not State.FAULT and self._linger < 0:
-                    self._step_state(t, k, f, track_err)
+                if sm.state is not FAULT and self._linger < 0:
+                    step_state(t, k, f, track_err)
 
                 # --- control and write -----------------------------------------------------
-                cx, cy, enable = self._control(t, f)
+                cx, cy, enable = control(t, f)
                 for st in spec.stalls:  # injected controller-side faults (tests, demos)
                     if st.at_s <= t < st.until_s and k % st.every == 0:
                         clock.stall_ns(int(st.ms * 1e6))
-                self._write(k, cx, cy, enable)
+                link.send_commands(cx, cy, enable)
                 t_cmd = 0 if lockstep else now_ns()
+                if self._estop_repeat and sm.state is FAULT and k > sm.fault_cycle:
+                    self._repeat_estop()
+                if poll is not None:  # the simulated drives take the commands
+                    poll()
+                if k % hb_every == 0:
+                    link.send_heartbeat(_node_state(sm))
 
                 # --- record ---------------------------------------------------------------
-                self._record(k, t, f, cx, cy, enable, pos_x, pos_y, pos_ref_x, pos_ref_y)
+                record(k, t, f, cx, cy, enable, pos_x, pos_y, pos_ref_x, pos_ref_y)
                 if lockstep:  # simulated time: no wall-clock measurements
-                    self._col_late[k] = self._col_collect[k] = self._col_compute[k] = 0
+                    col_late[k] = col_collect[k] = col_compute[k] = 0
                 else:
-                    self._col_late[k] = lateness
-                    self._col_collect[k] = t_in - now if t_in > now else 0
-                    self._col_compute[k] = t_cmd - t_in
+                    col_late[k] = lateness
+                    col_collect[k] = t_in - now if t_in > now else 0
+                    col_compute[k] = t_cmd - t_in
                 k += 1
                 self.telemetry.n = k
                 self.cycle = k
@@ -628,23 +661,6 @@ class ControlLoop:
         )
 
     # --- phases of the cycle ----------------------------------------------------------------
-
-    def _read(self, k: int, t: float, sensor_deadline_ns: int) -> None:
-        """SYNC, then the cycle's frames: polled (in-process simulator) or collected."""
-        link = self.link
-        link.begin_cycle(k, t)
-        link.send_sync()
-        try:
-            if self.poll is not None:
-                self.poll()
-                link.drain()
-            elif self.spec.lockstep:
-                now_ns = self.clock.now_ns
-                link.collect(now_ns() + int(self.spec.lockstep_timeout_s * 1e9), now_ns)
-            else:
-                link.collect(sensor_deadline_ns, self.clock.now_ns)
-        except can.CanError as exc:
-            self._fault(k, Fault(FaultReason.BUS_ERROR, f"receiving failed ({exc})"))
 
     def _plan_row(self, i: int) -> None:
         """TRACK: the references of plan row ``i`` (θ relative to the TRACK start)."""
@@ -696,19 +712,6 @@ class ControlLoop:
                 cy *= scale
             return cx, cy, True
         return 0.0, 0.0, state is State.ARMED
-
-    def _write(self, k: int, cx: float, cy: float, enable: bool) -> None:
-        """The commands (and a FAULT's repeated ESTOP), the simulator's turn, the heartbeat."""
-        link = self.link
-        link.send_commands(cx, cy, enable)
-        sm = self.sm
-        if self._estop_repeat and sm.state is State.FAULT and k > sm.fault_cycle:
-            link.send_estop(int(sm.fault_reason.reason.estop))
-            self._estop_repeat = False
-        if self.poll is not None:
-            self.poll()
-        if k % self._hb_every == 0:
-            link.send_heartbeat(_node_state(sm))
 
     def _record(
         self,
@@ -802,6 +805,11 @@ class ControlLoop:
             return
         self.sm.fault(k, fault)
         self._announce_fault()
+
+    def _repeat_estop(self) -> None:
+        """The cycle after the FAULT: the ESTOP once more (a lost frame must not matter)."""
+        self.link.send_estop(int(self.sm.fault_reason.reason.estop))
+        self._estop_repeat = False
 
     def _announce_fault(self) -> None:
         self.link.send_estop(int(self.sm.fault_reason.reason.estop))

@@ -223,8 +223,12 @@ def test_readings_are_serialised_across_threads() -> None:
         state[0] = v + 1000
         return v
 
-    clock = SimTimeClock(raw_ns=racy_raw)
+    # The fake raw clock advances 1 µs per reading: with the default 10 ms threshold, a
+    # thread the OS leaves waiting for the GIL through 10 000 readings of the other would
+    # be a (correctly detected) stall that pauses time. This test is about the lock, so
+    # the threshold is out of reach (n readings of both threads together).
     n = 20_000
+    clock = SimTimeClock(raw_ns=racy_raw, stall_threshold_s=1.0)
     out: dict[str, list[int]] = {}
 
     def hammer(name: str) -> None:

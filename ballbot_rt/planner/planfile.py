@@ -206,7 +206,10 @@ def validate_plan(
     dt = np.diff(t)
     if np.any(dt <= 0.0):
         bad = int(np.flatnonzero(dt <= 0.0)[0]) + 1
-        raise PlanError(f"{src}: field 't': not strictly increasing at row {bad}")
+        raise PlanError(
+            f"{src}: field 't': not strictly increasing at row {bad} "
+            f"(t = {t[bad]:.9g} s, row {bad - 1}: t = {t[bad - 1]:.9g} s)"
+        )
     ideal = np.arange(n) / plan_rate
     dev = np.abs(t - ideal)
     if dev.max() > TIME_TOL_S:

@@ -51,7 +51,7 @@ from .states import State, StateMachine
 from .telemetry import Telemetry
 
 LINGER_CYCLES = 2
-ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration
+ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration  # mutate: equivalent[1.0 → 2.0] — a larger buffer only
 
 # Fault reason prefix → ESTOP.Reason on the wire.
 _ESTOP_REASONS = {
@@ -143,7 +143,7 @@ class RunSpec:
     """What to run. ``plan`` None = balance only for ``balance_duration_s``."""
 
     plan: Plan | None = None
-    settle_s: float = 1.0  # BALANCE before TRACK
+    settle_s: float = 1.0  # BALANCE before TRACK  # mutate: equivalent[1.0 → 2.0] — the CLI always passes --settle
     hold_s: float = 5.0  # HOLD at the plan's end before STOP
     balance_duration_s: float = 10.0
     feedforward: bool | None = None  # None: cfg.control.feedforward
@@ -161,6 +161,7 @@ class RunSpec:
         return s.arm_timeout_s + work + s.stop_ramp_s + ARM_MARGIN_S
 
     def capacity(self, cfg: HwConfig) -> int:
+        # mutate: equivalent[4 → 5; 16 → 17] — a larger buffer only
         return math.ceil(self.duration_s(cfg) * cfg.control.rate_hz) + 4 * LINGER_CYCLES + 16
 
 

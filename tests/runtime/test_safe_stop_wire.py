@@ -117,6 +117,41 @@ def test_detecting_cycle_sends_the_safe_stop_on_the_wire(
     assert again[0]["Reason"] == first[0]["Reason"]
     assert again[0]["Counter"] == (first[0]["Counter"] + 1) & 0xF
 
-    # … and the drives stay commanded off to the end of the run.
+    # … and the drives stay commanded off to the end of the run, which lingers 2 cycles
+    # after the repeat (so the telemetry shows the drives' own status, disabled) and ends.
     for i in range(k + 2, len(cycles)):
         _assert_stopped(cfg, cycles[i], f"cycle {i}")
+    assert len(cycles) == k + 4
+
+
+def test_a_bug_inside_the_loop_still_stops_the_drives_on_the_wire(
+    hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An exception in the middle of a cycle: that cycle's commands are zero current with
+    Enable = 0 and an ESTOP (INTERNAL_ERROR) follows, before the exception propagates."""
+    from ballbot_rt.sim.nodes import SimulatedRobot
+
+    real_poll = SimulatedRobot.poll
+    calls = {"n": 0}
+    bad_cycle = 199  # two polls per cycle: call 2k + 1 is cycle k's first (after SYNC)
+
+    def failing_poll(self, timeout_s: float = 0.0) -> int:
+        calls["n"] += 1
+        if calls["n"] == 2 * bad_cycle + 1:
+            raise RuntimeError("injected bug")
+        return real_poll(self, timeout_s)
+
+    monkeypatch.setattr(SimulatedRobot, "poll", failing_poll)
+    with pytest.raises(RuntimeError, match="injected bug"):
+        session(hw, tmp_path, balance_duration_s=2.0)
+    (run_dir,) = tmp_path.iterdir()
+    cycles = wire_cycles(hw, run_dir)
+    assert len(cycles) == bad_cycle + 1
+    controller = hw.can.nodes["controller"]
+    for i in range(bad_cycle):
+        assert not cycles[i].named("ESTOP", sender=controller)
+    assert any(c.named("DRIVE_X_CMD")[0]["Enable"] == 1 for c in cycles[:bad_cycle])
+    last = cycles[bad_cycle]
+    _assert_stopped(hw, last, f"cycle {bad_cycle} (the exception)")
+    estops = last.named("ESTOP", sender=controller)
+    assert [e["Reason"] for e in estops] == [int(EstopReason.INTERNAL_ERROR)]

@@ -1,0 +1,43 @@
+"""The loop's clocks keep their contracts (lower bounds only: no wall-clock asserts).
+
+``MonotonicClock.sleep_until_ns`` never returns before the deadline and ``stall_ns`` is
+busy for at least the asked time (an injected stall that returned early would not
+exercise the overrun budget); ``SimulatedClock`` moves only by sleeping, stalling and its
+per-reading cost.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ballbot_rt.runtime.loop import MonotonicClock, SimulatedClock
+
+
+def test_monotonic_sleep_until_never_returns_early() -> None:
+    clock = MonotonicClock()
+    for delta_ns in (0, 200_000, 1_000_000):
+        deadline = time.monotonic_ns() + delta_ns
+        clock.sleep_until_ns(deadline)
+        assert time.monotonic_ns() >= deadline
+
+
+def test_monotonic_stall_is_busy_for_at_least_its_duration() -> None:
+    clock = MonotonicClock()
+    for duration_ns in (500_000, 2_000_000):
+        t0 = time.monotonic_ns()
+        clock.stall_ns(duration_ns)
+        assert time.monotonic_ns() - t0 >= duration_ns
+    assert clock.now_ns() <= time.monotonic_ns()
+
+
+def test_simulated_clock_moves_only_by_sleep_stall_and_cost() -> None:
+    c = SimulatedClock(start_ns=1000, cost_ns=0)
+    assert c.now_ns() == 1000 and c.now_ns() == 1000
+    c.sleep_until_ns(5000)
+    assert c.now_ns() == 5000
+    c.sleep_until_ns(4000)  # a deadline in the past: no time travel
+    assert c.now_ns() == 5000
+    c.stall_ns(250)
+    assert c.now_ns() == 5250
+    c = SimulatedClock(start_ns=0, cost_ns=7)
+    assert [c.now_ns() for _ in range(3)] == [7, 14, 21]

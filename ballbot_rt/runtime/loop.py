@@ -431,9 +431,13 @@ class ControlLoop:
                             tau_x, tau_y = p_tau_x[0], p_tau_y[0]
                         elif new is State.HOLD:
                             last = n_rows - 1
+                            # The cycle entering HOLD already ran row n − 1 (the index is clamped):
+                            # mutate: equivalent[remove statement] — row n − 1 is already set
                             phi_p_x, phi_p_y = p_phi_x[last], p_phi_y[last]
+                            # mutate: equivalent[remove statement] — row n − 1 is already set
                             th_p_x, th_p_y = th0_x + p_th_x[last], th0_y + p_th_y[last]
                             dphi_p_x = dphi_p_y = dth_p_x = dth_p_y = 0.0
+                            # mutate: equivalent[remove statement] — row n − 1 is already set
                             tau_x, tau_y = p_tau_x[last], p_tau_y[last]
                         elif new is State.STOP and prev is State.HOLD:
                             final_err = track_err

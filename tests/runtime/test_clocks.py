@@ -41,3 +41,22 @@ def test_simulated_clock_moves_only_by_sleep_stall_and_cost() -> None:
     assert c.now_ns() == 5250
     c = SimulatedClock(start_ns=0, cost_ns=7)
     assert [c.now_ns() for _ in range(3)] == [7, 14, 21]
+
+
+def test_timing_columns_measure_the_loops_own_work(hw, tmp_path) -> None:
+    """On a clock where each reading costs 1 µs, collecting and computing take time: the
+    collect and compute columns are positive and the loop is never late or overrunning."""
+    from .conftest import session
+
+    res = session(
+        hw,
+        tmp_path,
+        lockstep=False,
+        clock=SimulatedClock(start_ns=0, cost_ns=1_000),
+        balance_duration_s=0.5,
+    )
+    assert res.exit_code == 0, res.summary["fault"]
+    a = res.telemetry.arrays()
+    assert (a["collect_ns"] > 0).all() and (a["compute_ns"] > 0).all()
+    assert (a["collect_ns"] < 1e6).all() and (a["compute_ns"] < 1e6).all()
+    assert res.summary["overruns"] == 0 and not a["skipped_periods"].any()

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ballbot_rt.config import HwConfig
+from ballbot_rt.control.laws import BallbotController, ControlParams
 from ballbot_rt.planner.planfile import Plan
 from ballbot_rt.runtime.session import SessionResult
 from ballbot_rt.runtime.states import State
@@ -73,3 +74,51 @@ def test_tilt_and_position_references_are_the_same_row(
     # runs, so in cycle k0 itself they still show the BALANCE reference)
     expected = r * (theta_p + plan_1m.phi) - origin
     assert np.array_equal(a["pos_ref"][ks[1:]], expected[1:])
+
+
+def test_the_commanded_currents_are_the_law_on_plan_row_k_minus_k0(
+    diag_run, plan_1m: Plan, hw: HwConfig
+) -> None:
+    """Replay: a fresh controller fed the recorded measurements and, per state, the
+    reference the loop must use (BALANCE: hold θ where it was; TRACK cycle k: every column
+    of plan row k − k₀; HOLD: the last row at rest) reproduces every commanded current
+    bit for bit."""
+    a = diag_run.telemetry.arrays()
+    state = a["state"]
+    k0, _ = _track_rows(diag_run, plan_1m)
+    kb = int(np.flatnonzero(state == State.BALANCE)[0])
+    stop = np.flatnonzero(state == State.STOP)
+    k_end = int(stop[0]) if stop.size else len(state)
+    ctrl = BallbotController(ControlParams.from_config(hw))
+    ctrl.reset(0.0, 0.0)
+    n = plan_1m.n_rows
+    zero = (0.0, 0.0)
+    for k in range(kb, k_end):
+        if k < k0:  # BALANCE: station keeping where it stood at BALANCE entry
+            th_p, phi_p, dphi_p, dth_p, tau = a["theta"][kb], zero, zero, zero, zero
+        elif k < k0 + n:  # TRACK (and the cycle entering HOLD): row k − k0
+            j = k - k0
+            th_p = a["theta"][k0] + plan_1m.theta[j]
+            phi_p, dphi_p = plan_1m.phi[j], plan_1m.dphi[j]
+            dth_p, tau = plan_1m.dtheta[j], plan_1m.tau_ff[j]
+            if j == n - 1:  # entering HOLD: the last row, at rest
+                dphi_p = dth_p = zero
+        else:  # HOLD: the last row, at rest
+            th_p = a["theta"][k0] + plan_1m.theta[-1]
+            phi_p, dphi_p, dth_p, tau = plan_1m.phi[-1], zero, zero, plan_1m.tau_ff[-1]
+        for axis, plane in enumerate(ctrl.planes):
+            current = plane.update(
+                float(a["phi"][k, axis]), float(a["dphi"][k, axis]),
+                float(a["theta"][k, axis]), float(a["dtheta"][k, axis]),
+                float(phi_p[axis]), float(dphi_p[axis]), float(th_p[axis]),
+                float(dth_p[axis]), float(tau[axis]),
+            )  # fmt: skip
+            assert current == a["current_cmd"][k, axis], (k, k - k0, axis)
+
+
+def test_no_frame_is_counted_missing_in_a_clean_lockstep_run(diag_run) -> None:
+    """Lockstep without injected faults: every cyclic frame answers its SYNC."""
+    a = diag_run.telemetry.arrays()
+    assert np.all(a["valid_mask"] == 0b1111)
+    assert not a["frames_missing"].any() and not a["frames_late"].any()
+    assert diag_run.summary["frames"]["missing"] == 0

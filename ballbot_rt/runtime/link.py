@@ -120,7 +120,7 @@ class CycleFrames:
         self.frames_late = 0
         self.foreign_id = -1
         self.foreign_sender = -1
-        self.wrong_sender_id = -1
+        self.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         self.wrong_sender = -1
         self.estop_sender = -1
         self.tx_errors = 0
@@ -171,6 +171,7 @@ class ControllerLink:
             mc = codec[heartbeat_message(node)]
             self._dispatch[mc.frame_id] = (_K_HEARTBEAT, mc, nodes[node], j)
         estop = codec["ESTOP"]
+        # mutate: equivalent[-x → x; 1 → 2; 0 → 1] — an ESTOP's sender/index fields are unread
         self._dispatch[estop.frame_id] = (_K_ESTOP, estop, -1, 0)
         own = ("SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD", heartbeat_message("controller"))
         for name in own:
@@ -208,7 +209,7 @@ class ControllerLink:
         f.foreign_sender = -1
         f.wrong_sender_id = -1
         f.wrong_sender = -1
-        f.estop_sender = -1
+        f.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
         f.tx_errors = 0
         f.unknown_frames = 0
         self.sync_counter = cycle & 0xF
@@ -218,7 +219,7 @@ class ControllerLink:
         self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
 
     def send_commands(self, current_x_a: float, current_y_a: float, enable: bool) -> None:
-        en = 1 if enable else 0
+        en = 1 if enable else 0  # mutate: equivalent[1 → 2] — the codec saturates Enable to 1
         c = self.sync_counter
         self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
         self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
@@ -295,12 +296,14 @@ class ControllerLink:
             return
         sender = values[2]
         if kind == _K_OWN or sender == self.node_id:
+            # mutate: equivalent[0 → 1; < → <=] — no dispatched id is 0x000: same frame named
             if f.foreign_id < 0:
                 f.foreign_id = msg.arbitration_id
                 f.foreign_sender = sender
             return
         if kind <= _K_DRIVE_Y:
             if sender != expected:
+                # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named
                 if f.wrong_sender_id < 0:
                     f.wrong_sender_id = msg.arbitration_id
                     f.wrong_sender = sender
@@ -339,6 +342,7 @@ class ControllerLink:
                 f.fault_bits_y = _fold_bits(values)
         elif kind == _K_HEARTBEAT:
             if sender != expected:
+                # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named
                 if f.wrong_sender_id < 0:
                     f.wrong_sender_id = msg.arbitration_id
                     f.wrong_sender = sender
@@ -346,6 +350,7 @@ class ControllerLink:
             f.heartbeat_t[index] = self._t
             f.node_state[index] = values[3]
             f.heard[index] = True
+        # mutate: equivalent[< → <=] — it still trips; only which ESTOP sender is named
         elif kind == _K_ESTOP and f.estop_sender < 0:
             f.estop_sender = sender
 

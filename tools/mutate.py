@@ -86,6 +86,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     ),
     "ballbot_rt/runtime/states.py": (
         "tests/runtime/test_states.py",
+        "tests/runtime/test_states_edges.py",
         "tests/runtime/test_link_frames.py",
         "tests/runtime/test_safe_stop_wire.py",
         "tests/runtime/test_plan_index.py",

@@ -83,6 +83,7 @@ class StateMachine:
         self.state = State.INIT
         self._t_start: float | None = None
         self.t_entered = 0.0
+        # mutate: equivalent[remove statement] — _enter(ARMED) sets it before it is read
         self._upright_since: float | None = None
         self.tracking_started = False
         self.done = False  # STOP ramp finished (or FAULT): the run may end

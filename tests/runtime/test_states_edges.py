@@ -1,0 +1,35 @@
+"""State machine edges found by the mutation run (tools/mutate.py): pure, time is an argument."""
+
+from __future__ import annotations
+
+import pytest
+
+from ballbot_rt.runtime.states import State
+
+from .test_states import DT, make, run_until, step
+
+
+def test_a_fault_during_the_stop_ramp_ends_the_run_as_a_fault() -> None:
+    sm = make(plan_s=None)
+    k = run_until(sm, State.STOP)  # balance_duration over: a completed run starts stopping
+    assert sm.end_reason == "completed" and not sm.done
+    sm.fault(k + 1, "tilt_limit: test")
+    assert sm.state is State.FAULT and sm.done
+    assert sm.end_reason == "fault" and sm.fault_cycle == k + 1
+    assert sm.current_scale((k + 1) * DT) == 0.0 and not sm.drives_enabled
+
+
+def test_the_stop_ramp_goes_linearly_to_zero_and_stays_there() -> None:
+    sm = make(plan_s=None, stop_ramp_s=0.2)
+    k = run_until(sm, State.STOP)
+    t0 = sm.t_entered
+    assert sm.current_scale(t0) == pytest.approx(1.0)
+    assert sm.current_scale(t0 + 0.05) == pytest.approx(0.75)
+    assert sm.current_scale(t0 + 0.1) == pytest.approx(0.5)
+    # asked past the ramp's end (before update() marks it done): zero, never negative
+    for late_s in (0.25, 1.0, 10.0):
+        assert sm.current_scale(t0 + late_s) == 0.0
+    while not sm.done:
+        k += 1
+        step(sm, k)
+    assert sm.current_scale(k * DT) == 0.0

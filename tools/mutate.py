@@ -93,6 +93,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/runtime/test_faults.py",
     ),
     "ballbot_rt/control/laws.py": (
+        "tests/control/test_params_validation.py",
         "tests/control/test_laws.py",
         "tests/runtime/test_plan_index.py",
         "tests/control/test_closed_loop.py",

@@ -69,7 +69,9 @@ class ControlParams:
     tracking: PidGains  # outer: θ_p − θ [rad] → φ_c [rad]
     feedforward: bool = False
     friction_comp_nm: float = 0.0  # D̂_c, 0 = off
+    # mutate: equivalent — from_config sets it; unused with the default friction_comp_nm = 0
     friction_comp_speed_radps: float = 0.05  # v_s: above it the compensation is sgn(θ̇)
+    # mutate: equivalent — from_config sets it; unused with the default friction_comp_nm = 0
     friction_comp_torque_nm: float = 1.0  # τ_s: near rest, ramp of sat(τ_fb/τ_s)
 
     def __post_init__(self) -> None:
@@ -189,6 +191,7 @@ class PlaneController:
         self.inner.reset()
         lim = self._limit_a
         c = float(current_a) if math.isfinite(current_a) else 0.0
+        # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
         self.current_a = lim if c > lim else (-lim if c < -lim else c)
         self.phi_c = 0.0
         self.phi_d = 0.0
@@ -225,11 +228,14 @@ class PlaneController:
         tau_fc = 0.0
         if self._fc_nm > 0.0 and not (self._ff and dtheta_p != 0.0):
             w = abs(dtheta) * self._inv_fc_speed
+            # mutate: equivalent[> → >=] — at θ̇ = 0, w = 0: the sign has weight 0
             sgn_v = 1.0 if dtheta > 0.0 else -1.0
+            # mutate: equivalent[>= → >] — at w = 1 the blend is exactly sgn(θ̇)
             if w >= 1.0:
                 sigma = sgn_v
             else:
                 s_tau = self.tau_fb_nm * self._inv_fc_torque
+                # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
                 s_tau = 1.0 if s_tau > 1.0 else (-1.0 if s_tau < -1.0 else s_tau)
                 sigma = w * sgn_v + (1.0 - w) * s_tau
             tau_fc = self._fc_nm * sigma
@@ -239,8 +245,10 @@ class PlaneController:
         lim = self._limit_a
         lo_a = prev - self._di_max_a
         hi_a = prev + self._di_max_a
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         if lo_a < -lim:
             lo_a = -lim
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if hi_a > lim:
             hi_a = lim
 
@@ -268,8 +276,10 @@ class PlaneController:
             self.valid = False
             return prev
         # Exact invariants despite float rounding in the τ ↔ current mapping.
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if current > hi_a:
             current = hi_a
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         elif current < lo_a:
             current = lo_a
         self.phi_c = phi_c

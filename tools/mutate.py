@@ -99,6 +99,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/control/test_closed_loop.py",
     ),
     "ballbot_rt/control/pid.py": (
+        "tests/control/test_pid_edges.py",
         "tests/control/test_pid.py",
         "tests/control/test_laws.py",
         "tests/runtime/test_plan_index.py",

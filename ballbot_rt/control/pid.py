@@ -142,12 +142,17 @@ class Pid:
         """
         lim_out = self.output_limit
         # Window [lo, hi] ⊆ [−limit, +limit]; a NaN bound counts as no narrowing.
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value (NaN fails both)
         lo = out_min if out_min > -lim_out else -lim_out
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if lo > lim_out:
             lo = lim_out
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value (NaN fails both)
         hi = out_max if out_max < lim_out else lim_out
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         if hi < -lim_out:
             hi = -lim_out
+        # mutate: equivalent[> → >=] — lo = hi: the midpoint is that same value
         if lo > hi:  # an inverted window: collapse it onto its midpoint (inside ±limit)
             lo = hi = 0.5 * (lo + hi)
         error = setpoint - measurement
@@ -172,8 +177,10 @@ class Pid:
         i_old = self.i_term
         i_new = i_old + self.ki * self.dt_s * error
         lim = self.integral_limit
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if i_new > lim:
             i_new = lim
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         elif i_new < -lim:
             i_new = -lim
         u = p + i_new + d
@@ -181,6 +188,7 @@ class Pid:
             # Rejected sample: keep the state, hold the last output inside the window.
             self.valid = False
             out = self.output
+            # mutate: equivalent[< → <=; > → >=] — clamping at equality gives the same value
             out = lo if out < lo else (hi if out > hi else out)
             self.output = out
             self.saturated = True

@@ -106,6 +106,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     ),
     "ballbot_rt/protocol/e2e.py": (
         "tests/protocol/test_e2e.py",
+        "tests/protocol/test_e2e_edges.py",
         "tests/runtime/test_link.py",
     ),
     "ballbot_rt/protocol/crc.py": (

@@ -94,6 +94,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     ),
     "ballbot_rt/control/laws.py": (
         "tests/control/test_params_validation.py",
+        "tests/control/test_laws_edges.py",
         "tests/control/test_laws.py",
         "tests/runtime/test_plan_index.py",
         "tests/control/test_closed_loop.py",

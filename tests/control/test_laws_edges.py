@@ -1,0 +1,63 @@
+"""Control-law contracts found by the mutation run (tools/mutate.py): a reset controller
+behaves exactly like a new one, and the friction compensation follows its blend law."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from ballbot_rt.config import HwConfig
+from ballbot_rt.control.laws import ControlParams, PlaneController
+
+
+@pytest.fixture
+def params(hw: HwConfig) -> ControlParams:
+    return ControlParams.from_config(hw)
+
+
+def _inputs(k: int) -> tuple[float, ...]:
+    """A deterministic, varied sequence of (φ, φ̇, θ, θ̇, φ_p, φ̇_p, θ_p, θ̇_p, τ_ff)."""
+    s = math.sin(0.1 * k)
+    c = math.cos(0.07 * k)
+    return (0.01 * s, 0.05 * c, 0.3 * s, 0.2 * c, 0.005 * c, 0.01 * s, 0.3 * c, 0.1 * s, 0.5 * s)
+
+
+def test_a_reset_controller_is_a_new_controller(params: ControlParams) -> None:
+    # integral action and derivative filters on in both loops: every memory matters
+    bal = dataclasses.replace(params.balance, ki=20.0, derivative_filter_hz=30.0)
+    trk = dataclasses.replace(params.tracking, ki=0.5, derivative_filter_hz=10.0)
+    p = params.with_gains(bal, trk)
+    used = PlaneController(p)
+    for k in range(300):
+        used.update(*_inputs(k))
+    used.reset(1.5)
+    new = PlaneController(p)
+    new.reset(1.5)
+    for k in range(300, 400):
+        assert used.update(*_inputs(k)) == new.update(*_inputs(k)), k
+        assert (used.phi_c, used.phi_d, used.tau_fb_nm) == (new.phi_c, new.phi_d, new.tau_fb_nm)
+
+
+def test_friction_compensation_blends_speed_sign_and_feedback_sign(params: ControlParams) -> None:
+    fc = params.friction_comp_nm
+    v_s = params.friction_comp_speed_radps
+    tau_s = params.friction_comp_torque_nm
+    assert fc > 0.0
+    # fresh controller: no feedback torque yet, so below v_s it is the speed share alone
+    for frac in (0.25, 0.5, -0.75):
+        ctrl = PlaneController(params)
+        ctrl.update(0.0, 0.0, 0.0, frac * v_s)
+        assert ctrl.tau_fc_nm == pytest.approx(fc * frac, rel=1e-12)
+    for frac in (1.0, 3.0, -2.0):  # at and above v_s: the full sgn(θ̇)
+        ctrl = PlaneController(params)
+        ctrl.update(0.0, 0.0, 0.0, frac * v_s)
+        assert ctrl.tau_fc_nm == math.copysign(fc, frac)
+    # at rest: the sign (saturated ramp) of last cycle's feedback torque
+    ctrl = PlaneController(params)
+    ctrl.update(1e-4, 0.0, 0.0, 0.0)  # a small lean: a small feedback torque
+    tb = ctrl.tau_fb_nm
+    assert 0.0 < abs(tb) < tau_s
+    ctrl.update(1e-4, 0.0, 0.0, 0.0)
+    assert ctrl.tau_fc_nm == pytest.approx(fc * tb / tau_s, rel=1e-12)

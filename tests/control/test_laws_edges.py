@@ -35,6 +35,11 @@ def test_a_reset_controller_is_a_new_controller(params: ControlParams) -> None:
     used.reset(1.5)
     new = PlaneController(p)
     new.reset(1.5)
+    readable = (
+        "current_a", "phi_c", "phi_d", "tau_nm", "tau_ff_nm", "tau_fc_nm", "tau_fb_nm",
+        "saturated", "phi_c_saturated", "valid",
+    )  # fmt: skip
+    assert {a: getattr(used, a) for a in readable} == {a: getattr(new, a) for a in readable}
     for k in range(300, 400):
         assert used.update(*_inputs(k)) == new.update(*_inputs(k)), k
         assert (used.phi_c, used.phi_d, used.tau_fb_nm) == (new.phi_c, new.phi_d, new.tau_fb_nm)

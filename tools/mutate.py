@@ -702,6 +702,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     n = sum(len(m.mutants) for m in modules)
     print(f"mutate: {len(modules)} module(s), {n} mutants, {args.jobs} job(s)", flush=True)
+
+    def _terminate(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM cleans up like Ctrl-C
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         wall = run(modules, args.jobs, args.timeout)
     except KeyboardInterrupt:

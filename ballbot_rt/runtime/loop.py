@@ -148,6 +148,7 @@ class RunSpec:
     balance_duration_s: float = 10.0
     feedforward: bool | None = None  # None: cfg.control.feedforward
     lockstep: bool = False
+    # mutate: equivalent[1.0 → 2.0] — waiting longer only delays a cycle whose frames never come
     lockstep_timeout_s: float = 1.0  # lockstep without poll: wall wait for a cycle's frames
     stalls: tuple[Stall, ...] = field(default=())
 

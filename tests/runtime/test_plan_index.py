@@ -32,6 +32,17 @@ def diag_run(hw: HwConfig, plan_1m: Plan, tmp_path_factory) -> SessionResult:
     return res
 
 
+@pytest.fixture(scope="module")
+def plain_run(hw: HwConfig, plan_1m: Plan, tmp_path_factory) -> SessionResult:
+    """Upright start: the plan starts where BALANCE held, so TRACK begins without a step in
+    the reference and the current is not slew-limited there (every input of row 0 shows)."""
+    res = session(
+        hw, tmp_path_factory.mktemp("plan_index_plain"), plan=plan_1m, settle_s=0.5, hold_s=0.5
+    )
+    assert res.exit_code == 0, res.summary["fault"]
+    return res
+
+
 def _track_rows(res: SessionResult, plan: Plan) -> tuple[int, np.ndarray]:
     """k₀ and the cycles k₀ … k₀ + N − 1 that run the plan's N rows."""
     state = res.telemetry.arrays()["state"]
@@ -76,16 +87,20 @@ def test_tilt_and_position_references_are_the_same_row(
     assert np.array_equal(a["pos_ref"][ks[1:]], expected[1:])
 
 
+@pytest.mark.parametrize("run", ["diag_run", "plain_run"])
 def test_the_commanded_currents_are_the_law_on_plan_row_k_minus_k0(
-    diag_run, plan_1m: Plan, hw: HwConfig
+    run: str, request: pytest.FixtureRequest, plan_1m: Plan, hw: HwConfig
 ) -> None:
     """Replay: a fresh controller fed the recorded measurements and, per state, the
     reference the loop must use (BALANCE: hold θ where it was; TRACK cycle k: every column
     of plan row k − k₀; HOLD: the last row at rest) reproduces every commanded current
     bit for bit."""
-    a = diag_run.telemetry.arrays()
+    res = request.getfixturevalue(run)
+    a = res.telemetry.arrays()
     state = a["state"]
-    k0, _ = _track_rows(diag_run, plan_1m)
+    k0, _ = _track_rows(res, plan_1m)
+    if run == "plain_run":  # the entry cycle's current is the law's, not the slew limit's
+        assert abs(a["current_cmd"][k0] - a["current_cmd"][k0 - 1]).max() < 0.5
     kb = int(np.flatnonzero(state == State.BALANCE)[0])
     stop = np.flatnonzero(state == State.STOP)
     k_end = int(stop[0]) if stop.size else len(state)

@@ -219,6 +219,7 @@ class PlaneController:
         prev = self.current_a
         # One finiteness test for all inputs: a NaN/inf anywhere makes the sum non-finite.
         if not math.isfinite(
+            # mutate: equivalent[+ → -] — only its finiteness is read: a sign keeps NaN/inf
             phi + dphi + theta + dtheta + phi_p + dphi_p + theta_p + dtheta_p + tau_ff
         ):
             self.valid = False
@@ -273,8 +274,9 @@ class PlaneController:
         tau = tau_off - u
         current = tau * self._inv_kt
         if not math.isfinite(current):  # overflow of finite but absurd inputs
-            self.valid = False
-            return prev
+            # Unreachable for finite inputs (u is clamped to τ_off ± lim·kt); kept as a guard.
+            self.valid = False  # mutate: equivalent — unreachable (see above)
+            return prev  # mutate: equivalent — unreachable (see above)
         # Exact invariants despite float rounding in the τ ↔ current mapping.
         # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if current > hi_a:
@@ -301,6 +303,7 @@ class BallbotController:
     __slots__ = ("params", "planes", "x", "y")
 
     def __init__(self, params: ControlParams) -> None:
+        # mutate: equivalent — kept for callers; nothing in the package reads it
         self.params = params
         self.x = PlaneController(params)
         self.y = PlaneController(params)

@@ -116,6 +116,7 @@ class Pid:
         """Integrator to zero; derivative memory primed by the next sample."""
         self.i_term = 0.0
         self.d_filtered = 0.0
+        # mutate: equivalent — never read while _has_prev is False
         self._prev_signal = 0.0
         self._has_prev = False
         self.p_term = 0.0

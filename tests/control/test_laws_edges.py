@@ -66,3 +66,38 @@ def test_friction_compensation_blends_speed_sign_and_feedback_sign(params: Contr
     assert 0.0 < abs(tb) < tau_s
     ctrl.update(1e-4, 0.0, 0.0, 0.0)
     assert ctrl.tau_fc_nm == pytest.approx(fc * tb / tau_s, rel=1e-12)
+
+
+def test_a_new_controller_is_valid_unsaturated_and_at_its_reset_current(
+    params: ControlParams,
+) -> None:
+    ctrl = PlaneController(params)
+    assert ctrl.valid and not ctrl.saturated and not ctrl.phi_c_saturated
+    assert (ctrl.current_a, ctrl.phi_c, ctrl.phi_d, ctrl.tau_nm) == (0.0, 0.0, 0.0, 0.0)
+    ctrl.update(float("nan"), 0.0, 0.0, 0.0)
+    assert not ctrl.valid
+    ctrl.reset(2.0)
+    assert ctrl.valid and ctrl.current_a == 2.0
+    assert ctrl.tau_nm == pytest.approx(2.0 * params.torque_per_amp_nm)
+
+
+def test_inner_loop_derivative_term_by_hand(params: ControlParams) -> None:
+    """Pure D on the centre-of-mass projection (kp = ki = 0, no outer loop, no friction
+    compensation): u = kd (ℓ cos φ_d φ̇_p − ℓ cos φ φ̇), τ = −u, current = τ / k_t."""
+    kd = 2.0
+    bal = dataclasses.replace(params.balance, kp=0.0, ki=0.0, kd=kd, derivative_on="error")
+    trk = dataclasses.replace(params.tracking, kp=0.0, ki=0.0, kd=0.0)
+    p = dataclasses.replace(params.with_gains(bal, trk), friction_comp_nm=0.0)
+    ell, kt = p.l_com_m, p.torque_per_amp_nm
+    for phi, dphi, phi_p, dphi_p in (
+        (0.3, 0.0, 0.3, 1.0),
+        (0.2, 0.5, -0.1, 0.0),
+        (0.0, 0.4, 0.4, 0.3),
+    ):
+        ctrl = PlaneController(p)
+        current = ctrl.update(phi, dphi, 0.0, 0.0, phi_p, dphi_p)
+        u = kd * (ell * math.cos(phi_p) * dphi_p - ell * math.cos(phi) * dphi)
+        assert current == pytest.approx(-u / kt, rel=1e-12, abs=1e-15)
+        assert ctrl.tau_nm == pytest.approx(current * kt, rel=1e-12, abs=1e-15)
+        assert ctrl.tau_fb_nm == pytest.approx(-u, rel=1e-12, abs=1e-15)
+        assert ctrl.phi_d == phi_p  # no outer-loop compensation

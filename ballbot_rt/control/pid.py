@@ -196,6 +196,7 @@ class Pid:
             return out
         # Conditional integration: advance only if unsaturated or moving back into range.
         if integrate and (
+            # mutate: equivalent[< → <=; > → >=] — at equality the first clause (or i_new = i_old) decides
             (lo <= u <= hi) or (u > hi and i_new < i_old) or (u < lo and i_new > i_old)
         ):
             self.i_term = i_new

@@ -42,6 +42,7 @@ class E2EReceiver:
 
     __slots__ = ("_last", "expected_sender", "lost", "max_delta_counter")
 
+    # mutate: equivalent[2 → 3] — every caller passes can.max_delta_counter
     def __init__(self, expected_sender: int, max_delta_counter: int = 2) -> None:
         if not 1 <= max_delta_counter <= 14:
             raise ValueError(f"max_delta_counter must be 1..14, got {max_delta_counter}")
@@ -69,7 +70,7 @@ class E2EReceiver:
         last = self._last
         if last < 0:
             self._last = counter
-            self.lost = 0
+            self.lost = 0  # mutate: equivalent — already 0 whenever _last < 0 (init, reset)
             return E2EStatus.OK
         delta = (counter - last) & _COUNTER_MASK
         if delta == 1:

@@ -51,3 +51,12 @@ def test_reset_forgets_everything() -> None:
     # the same answers as a new controller from here on (no derivative kick either)
     for k in range(5):
         assert pid.update(0.5, 0.1 * k) == fresh.update(0.5, 0.1 * k)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_integrator_is_clamped_at_both_limits(sign: float) -> None:
+    pid = Pid(PidGains(kp=0.0, ki=100.0, integral_limit=0.3), DT)
+    for _ in range(200):
+        pid.update(sign * 1.0, 0.0)
+    assert pid.i_term == sign * 0.3
+    assert pid.output == sign * 0.3

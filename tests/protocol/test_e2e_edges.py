@@ -52,3 +52,19 @@ def test_echo_of_every_sync_counter() -> None:
                 assert check_echo(True, c, SENDER, SENDER, sync) is E2EStatus.WRONG_SEQUENCE
         assert check_echo(False, sync, SENDER, SENDER, sync) is E2EStatus.CRC_ERROR
         assert check_echo(True, sync, SENDER + 1, SENDER, sync) is E2EStatus.WRONG_SENDER
+
+
+def test_statuses_are_distinct_and_only_ok_ones_are_accepted() -> None:
+    from ballbot_rt.protocol.e2e import ACCEPTED
+
+    names = ("OK", "REPEATED", "OK_SOME_LOST", "WRONG_SEQUENCE", "CRC_ERROR", "WRONG_SENDER")
+    members = [E2EStatus[n] for n in names]
+    assert len(set(members)) == len(names) == len(E2EStatus)  # no aliases
+    assert [m.name for m in members] == list(names)
+    assert ACCEPTED == {E2EStatus.OK, E2EStatus.OK_SOME_LOST}
+
+
+def test_a_new_receiver_has_lost_nothing() -> None:
+    rx = E2EReceiver(SENDER, 3)
+    assert rx.lost == 0 and rx.last_counter is None
+    assert rx.check(True, 9, SENDER) is E2EStatus.OK and rx.lost == 0

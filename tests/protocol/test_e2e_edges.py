@@ -61,7 +61,7 @@ def test_statuses_are_distinct_and_only_ok_ones_are_accepted() -> None:
     members = [E2EStatus[n] for n in names]
     assert len(set(members)) == len(names) == len(E2EStatus)  # no aliases
     assert [m.name for m in members] == list(names)
-    assert ACCEPTED == {E2EStatus.OK, E2EStatus.OK_SOME_LOST}
+    assert {E2EStatus.OK, E2EStatus.OK_SOME_LOST} == ACCEPTED
 
 
 def test_a_new_receiver_has_lost_nothing() -> None:

@@ -115,6 +115,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/protocol/test_codec.py",
     ),
     "ballbot_rt/protocol/codec.py": (
+        "tests/protocol/test_codec_edges.py",
         "tests/protocol/test_codec.py",
         "tests/protocol/test_dbc.py",
         "tests/protocol/test_inproc.py",

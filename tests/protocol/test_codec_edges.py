@@ -1,0 +1,84 @@
+"""Codec edges the robot's DBC does not exercise (mutation-run findings, tools/mutate.py):
+an offset of exactly 1, physical bounds off the raw grid, a signal without a range, and
+the classic-CAN DLC bound of the bus-load arithmetic."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from ballbot_rt.protocol.codec import MAX_DLC, Codec, frame_bits
+
+EDGES_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: A B
+
+BO_ 20 EDGES: 8 A
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" B
+ SG_ Counter : 8|4@1+ (1,0) [0|15] "" B
+ SG_ Sender : 12|4@1+ (1,0) [0|15] "" B
+ SG_ K : 16|8@1+ (0.5,1) [1|128.5] "" B
+ SG_ G : 24|8@1+ (0.3,0) [0.1|10] "" B
+ SG_ N : 32|4@1+ (1,0) [0|0] "" B
+ SG_ M : 36|4@1+ (1,0) [0|15] "" B
+
+BA_DEF_ BO_  "E2EDataID" INT 0 65535;
+BA_DEF_DEF_  "E2EDataID" 0;
+BA_ "E2EDataID" BO_ 20 4242;
+"""
+
+
+@pytest.fixture(scope="module")
+def edges(tmp_path_factory) -> tuple[Any, Any]:
+    import cantools
+
+    path = tmp_path_factory.mktemp("dbc") / "edges.dbc"
+    path.write_text(EDGES_DBC, encoding="utf-8")
+    return Codec.from_dbc(path)["EDGES"], cantools.database.load_file(str(path), strict=True)
+
+
+def _both(edges, *values: float) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    mc, db = edges
+    frame = mc.encode(5, 3, *values)
+    ref = db.decode_message("EDGES", frame, decode_choices=False)
+    return mc.decode(frame), ref
+
+
+@pytest.mark.parametrize("k", [1.0, 1.5, 2.0, 64.5, 128.5])
+def test_offset_of_one_round_trips_like_cantools(edges, k: float) -> None:
+    ours, ref = _both(edges, k, 1.2, 3, 4)
+    assert ours[3] == k and ref["K"] == k
+
+
+def test_saturation_stays_inside_bounds_off_the_raw_grid(edges) -> None:
+    # G: scale 0.3 within [0.1, 10] → raw 1..33, i.e. 0.3 … 9.9 (never 0.0 or 10.2)
+    for g, expect in ((-5.0, 0.3), (0.0, 0.3), (0.1, 0.3), (10.0, 9.9), (100.0, 9.9)):
+        ours, ref = _both(edges, 2.0, g, 3, 4)
+        assert ours[4] == pytest.approx(expect) and ref["G"] == pytest.approx(expect), g
+    mc, _ = edges
+    g_spec = next(s for s in mc.signals if s.name == "G")
+    assert (g_spec.raw_min, g_spec.raw_max) == (1, 33)
+
+
+def test_a_signal_without_a_range_saturates_at_its_field_width(edges) -> None:
+    mc, _ = edges
+    n_spec = next(s for s in mc.signals if s.name == "N")
+    assert (n_spec.raw_min, n_spec.raw_max) == (0, 15)
+    for n, expect in ((100, 15), (15, 15), (-3, 0), (7, 7)):
+        ours, ref = _both(edges, 2.0, 1.2, n, 9)
+        assert ours[5] == expect and ref["N"] == expect, n
+        assert ours[6] == 9 and ref["M"] == 9, "the neighbour field is untouched"
+
+
+def test_frame_bits_classic_can_only() -> None:
+    assert MAX_DLC == 8
+    assert frame_bits(0, stuffed=False) == 47 and frame_bits(8, stuffed=False) == 111
+    assert frame_bits(8) == 135 and frame_bits(0) == 47 + 33 // 4
+    for bad in (-1, 9, 64):
+        with pytest.raises(ValueError, match="DLC"):
+            frame_bits(bad)

@@ -453,12 +453,16 @@ def _apply(source: str, index: int) -> tuple[str, str, str]:
     raise IndexError(index)
 
 
-def sample(mutants: list[Mutant], n: int) -> list[Mutant]:
-    """``n`` mutants spread evenly over the module (deterministic), or all of them."""
+def sample(mutants: list[Mutant], n: int, shift: float = 0.0) -> list[Mutant]:
+    """``n`` mutants spread evenly over the module (deterministic), or all of them.
+
+    ``shift`` ∈ [0, 1) moves every pick by that fraction of the spacing: 0.5 gives a
+    second sample (almost) disjoint from the first, to check a score out of sample.
+    """
     if n <= 0 or n >= len(mutants):
         return mutants
     step = len(mutants) / n
-    return [mutants[int(i * step)] for i in range(n)]
+    return [mutants[min(len(mutants) - 1, int((i + shift) * step))] for i in range(n)]
 
 
 # --- running --------------------------------------------------------------------------------
@@ -675,6 +679,12 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="per module, spread evenly over it (default 0: all)",
     )
+    ap.add_argument(
+        "--shift",
+        type=float,
+        default=0.0,
+        help="with --max-mutants: move the sample by this fraction of its spacing (0..1)",
+    )
     ap.add_argument("--jobs", type=int, default=2, help="parallel pytest runs (default 2)")
     ap.add_argument(
         "--timeout", type=float, default=None, help="per mutant [s] (default 3×baseline+10)"
@@ -684,11 +694,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.jobs < 1:
         raise SystemExit("error: --jobs must be ≥ 1")
+    if not 0.0 <= args.shift < 1.0:
+        raise SystemExit("error: --shift must be in [0, 1)")
 
     modules = []
     for path in _select(args.module):
         all_mutants = mutants_of(path)
-        chosen = sample(all_mutants, args.max_mutants)
+        chosen = sample(all_mutants, args.max_mutants, args.shift)
         # the equivalents are listed whether sampled or not
         chosen_ids = {m.index for m in chosen}
         chosen += [m for m in all_mutants if m.equivalent and m.index not in chosen_ids]

@@ -116,7 +116,7 @@ class SimulatedClock:
         return self.t_ns
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
-        if deadline_ns > self.t_ns:
+        if deadline_ns > self.t_ns:  # mutate: equivalent[> → >=] — equal: t stays the same
             self.t_ns = deadline_ns
 
     def stall_ns(self, duration_ns: int) -> None:
@@ -377,6 +377,7 @@ class ControlLoop:
                 if state is State.TRACK:
                     i = int((t - t_track) * rate_hz + 0.5)
                     if i >= n_rows:
+                        # mutate: equivalent[1 → 2] — that cycle enters HOLD, which sets the last row
                         i = n_rows - 1
                     phi_p_x = p_phi_x[i]
                     phi_p_y = p_phi_y[i]

@@ -137,3 +137,14 @@ def test_no_frame_is_counted_missing_in_a_clean_lockstep_run(diag_run) -> None:
     assert np.all(a["valid_mask"] == 0b1111)
     assert not a["frames_missing"].any() and not a["frames_late"].any()
     assert diag_run.summary["frames"]["missing"] == 0
+
+
+def test_position_is_relative_to_where_the_robot_first_stood(diag_run, hw: HwConfig) -> None:
+    """pos = r (θ + φ) − origin, origin taken in the first cycle with every frame fresh."""
+    a = diag_run.telemetry.arrays()
+    r = hw.model.r_ball_m
+    k1 = int(np.flatnonzero(a["valid_mask"] == 0b1111)[0])
+    origin = r * (a["theta"][k1] + a["phi"][k1])
+    assert np.all(origin != 0.0)  # the tilted start: a real offset
+    assert np.all(a["pos"][k1] == 0.0)
+    assert np.array_equal(a["pos"][k1:], r * (a["theta"][k1:] + a["phi"][k1:]) - origin)

@@ -139,3 +139,29 @@ def test_id_and_node_zero_are_real_ids(hw: HwConfig, fields: dict, reason: str) 
     """-1 means "none": CAN id 0x000 and node id 0 must trip the check like any other."""
     r = _at(hw, State.BALANCE, **fields)
     assert r is not None and r.startswith(reason), r
+
+
+def test_imu_angles_are_checked_even_when_the_rates_frame_is_missing(hw: HwConfig) -> None:
+    amax = math.radians(hw.safety.sensor_max_angle_deg)
+    feed = Feed(hw, State.ARMED)
+    feed.f.fresh[1] = False  # IMU_RATES lost this cycle; IMU_ANGLES arrived
+    feed.f.fresh_mask = 0b1101
+    feed.f.phi_y = 1.5 * amax
+    r = feed.cycle()
+    assert r is not None and r.startswith("sensor_invalid_value") and "IMU_ANGLES" in r, r
+
+
+def test_a_plan_without_a_model_value_is_refused(hw: HwConfig) -> None:
+    from ballbot_rt.errors import PlanError
+    from ballbot_rt.runtime.safety import check_plan_matches_model
+
+    model = hw.model.as_dict()
+    meta = {"model": dict(model), "rate_hz": hw.control.rate_hz}
+    check_plan_matches_model(meta, hw, "p.npz")  # the control: complete, it passes
+    for name in model:
+        for bad in (None, "1.0", True):
+            broken = {**meta, "model": {k: v for k, v in model.items() if k != name}}
+            if bad is not None:
+                broken["model"][name] = bad
+            with pytest.raises(PlanError, match=rf"meta\.model\.{name}"):
+                check_plan_matches_model(broken, hw, "p.npz")

@@ -76,6 +76,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/runtime/test_safe_stop_wire.py",
         "tests/runtime/test_plan_index.py",
         "tests/runtime/test_faults.py",
+        "tests/runtime/test_bus_errors.py",
         "tests/runtime/test_lockstep.py",
     ),
     "ballbot_rt/runtime/link.py": (

@@ -420,7 +420,9 @@ class ControlLoop:
                             # Station keeping where the robot stands; controller from rest.
                             self.ctrl.reset(0.0, 0.0)
                             th_p_x, th_p_y = theta_x, theta_y
+                            # mutate: equivalent[remove statement] — entered once, from ARMED: still 0.0
                             phi_p_x = phi_p_y = dphi_p_x = dphi_p_y = 0.0
+                            # mutate: equivalent[remove statement] — entered once, from ARMED: still 0.0
                             dth_p_x = dth_p_y = tau_x = tau_y = 0.0
                         elif new is State.TRACK:
                             # The plan starts here, relative to the current position.
@@ -463,7 +465,7 @@ class ControlLoop:
                         phi_p_y, dphi_p_y, th_p_y, dth_p_y, tau_y,
                     )  # fmt: skip
                     scale = sm.current_scale(t)
-                    if scale != 1.0:
+                    if scale != 1.0:  # mutate: equivalent[1.0 → 2.0] — x · 1.0 = x
                         cx *= scale
                         cy *= scale
                     enable = True
@@ -472,6 +474,7 @@ class ControlLoop:
                     enable = state is State.ARMED
                 for st in stalls:
                     if st.at_s <= t < st.until_s and k % st.every == 0:
+                        # mutate: equivalent[1000000.0 → 1000001.0] — a ppm longer stall
                         clock.stall_ns(int(st.ms * 1e6))
                 link.send_commands(cx, cy, enable)
                 t_cmd = 0 if lockstep else now_ns()

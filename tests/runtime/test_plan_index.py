@@ -148,3 +148,12 @@ def test_position_is_relative_to_where_the_robot_first_stood(diag_run, hw: HwCon
     assert np.all(origin != 0.0)  # the tilted start: a real offset
     assert np.all(a["pos"][k1] == 0.0)
     assert np.array_equal(a["pos"][k1:], r * (a["theta"][k1:] + a["phi"][k1:]) - origin)
+
+
+def test_final_position_error_is_taken_when_hold_ends(plain_run) -> None:
+    """summary.final_position_error_m: |pos − pos_ref| in the cycle HOLD hands over to STOP."""
+    a = plain_run.telemetry.arrays()
+    k_stop = int(np.flatnonzero(a["state"] == State.STOP)[0])
+    assert a["state"][k_stop - 1] == State.HOLD
+    err = np.hypot(*(a["pos"][k_stop] - a["pos_ref"][k_stop]))
+    assert plain_run.summary["final_position_error_m"] == err

@@ -528,7 +528,7 @@ class ControlLoop:
                     col_compute_ns[k] = t_cmd - t_in
                 k += 1
                 tel.n = k
-                self.cycle = k
+                self.cycle = k  # mutate: equivalent — progress for callers; nothing reads it
 
                 # --- end of run ----------------------------------------------------------
                 if sm.done:

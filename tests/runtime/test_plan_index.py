@@ -157,3 +157,11 @@ def test_final_position_error_is_taken_when_hold_ends(plain_run) -> None:
     assert a["state"][k_stop - 1] == State.HOLD
     err = np.hypot(*(a["pos"][k_stop] - a["pos_ref"][k_stop]))
     assert plain_run.summary["final_position_error_m"] == err
+
+
+def test_drive_states_are_recorded_every_cycle(plain_run) -> None:
+    """The drives report DriveState = enabled (1) through BALANCE, TRACK and HOLD."""
+    a = plain_run.telemetry.arrays()
+    busy = (a["state"] >= State.BALANCE) & (a["state"] <= State.HOLD)
+    assert busy.sum() > 1000
+    assert np.all(a["drive_state"][busy] == 1)

@@ -154,7 +154,7 @@ class StateMachine:
         self.end_reason = reason
         self._enter(State.STOP, t)
         if not balancing:  # nothing is being driven: there is nothing to ramp down
-            self.stop_ramp_from = 0.0
+            self.stop_ramp_from = 0.0  # mutate: equivalent — done: current_scale is 0 anyway
             self.done = True
 
     def fault(self, cycle: int, reason: str) -> None:

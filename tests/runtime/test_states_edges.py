@@ -33,3 +33,33 @@ def test_the_stop_ramp_goes_linearly_to_zero_and_stays_there() -> None:
         k += 1
         step(sm, k)
     assert sm.current_scale(k * DT) == 0.0
+
+
+def test_the_arming_window_counts_from_the_first_update_not_from_zero() -> None:
+    t0 = 100.0
+    sm = make(arm_timeout_s=1.0)
+    for k in range(int(0.9 / DT)):  # never ready, but within the window
+        assert (
+            sm.update(t0 + k * DT, k, nodes_ready=False, tilt_abs_max_rad=0.0, plan_time_s=0.0)
+            is State.INIT
+        )
+    k = int(1.1 / DT)
+    assert (
+        sm.update(t0 + k * DT, k, nodes_ready=False, tilt_abs_max_rad=0.0, plan_time_s=0.0)
+        is State.FAULT
+    )
+    assert sm.fault_reason.startswith("arm_timeout")
+
+
+def test_upright_exactly_at_the_limit_arms() -> None:
+    import math
+
+    lim = math.radians(2.0)
+    sm = make(arm_upright_rad=lim)
+    k = run_until(sm, State.ARMED)
+    k = run_until(sm, State.BALANCE, start=k + 1, tilt=lim)
+    assert sm.state is State.BALANCE
+    sm = make(arm_upright_rad=lim)
+    k = run_until(sm, State.ARMED)
+    for j in range(k + 1, k + 200):
+        assert step(sm, j, tilt=math.nextafter(lim, 1.0)) is State.ARMED

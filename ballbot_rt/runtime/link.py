@@ -118,11 +118,11 @@ class CycleFrames:
         self.heard = [False] * n_nodes
         self.crc_errors = 0
         self.frames_late = 0
-        self.foreign_id = -1
+        self.foreign_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         self.foreign_sender = -1
         self.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         self.wrong_sender = -1
-        self.estop_sender = -1
+        self.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
         self.tx_errors = 0
         self.unknown_frames = 0
 
@@ -207,7 +207,7 @@ class ControllerLink:
         f.frames_late = 0
         f.foreign_id = -1
         f.foreign_sender = -1
-        f.wrong_sender_id = -1
+        f.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         f.wrong_sender = -1
         f.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
         f.tx_errors = 0
@@ -320,6 +320,7 @@ class ControllerLink:
                 return
             if st is E2EStatus.WRONG_SEQUENCE:  # echo matches: re-synchronise the stream
                 rx.reset()
+                # mutate: equivalent[True → False] — the SYNC echo still proves each frame fresh
                 rx.check(True, counter, sender)
             f.fresh[index] = True
             f.fresh_mask |= 1 << index

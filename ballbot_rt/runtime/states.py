@@ -178,6 +178,7 @@ class StateMachine:
             if self.done:
                 return 0.0
             remaining = 1.0 - (t - self.t_entered) / self._stop_ramp_s
+            # mutate: equivalent[> → >=] — at 0 both give 0
             return self.stop_ramp_from * (remaining if remaining > 0.0 else 0.0)
         return 0.0
 

@@ -81,3 +81,18 @@ def test_each_fault_bit_of_each_drive_reaches_the_monitor(
     assert getattr(f, f"drive_state_{axis}") == 1
     other_axis = "y" if axis == "x" else "x"
     assert getattr(f, f"fault_bits_{other_axis}") == 0
+
+
+def test_a_cyclic_frame_of_the_wrong_length_counts_as_a_crc_error(
+    link_and_other, hw: HwConfig
+) -> None:
+    import can
+
+    link, other, codec = link_and_other
+    link.begin_cycle(0, 0.0)
+    mc = codec["IMU_ANGLES"]
+    other.send(can.Message(arbitration_id=mc.frame_id, is_extended_id=False, data=b"\x01\x02\x03"))
+    link.drain()
+    f = link.frames
+    assert f.crc_errors == 1 and link.crc_errors_total == 1
+    assert not f.fresh[0]

@@ -8,6 +8,8 @@ tolerances, which is why the closed-loop tests cannot see it.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -165,3 +167,20 @@ def test_drive_states_are_recorded_every_cycle(plain_run) -> None:
     busy = (a["state"] >= State.BALANCE) & (a["state"] <= State.HOLD)
     assert busy.sum() > 1000
     assert np.all(a["drive_state"][busy] == 1)
+
+
+def test_a_clean_run_counts_no_frame_errors_and_its_heartbeat_counts_up(
+    plain_run, hw: HwConfig
+) -> None:
+    from .wire import wire_cycles
+
+    f = plain_run.summary["frames"]
+    assert (f["crc_errors"], f["tx_errors"], f["unknown"], f["missing"]) == (0, 0, 0, 0)
+    controller = hw.can.nodes["controller"]
+    counters = [
+        hb["Counter"]
+        for c in wire_cycles(hw, plain_run.run_dir)
+        for hb in c.named("HEARTBEAT_CONTROLLER", sender=controller)
+    ]
+    assert len(counters) > 20
+    assert all((b - a) & 0xF == 1 for a, b in itertools.pairwise(counters))

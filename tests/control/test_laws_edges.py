@@ -101,3 +101,11 @@ def test_inner_loop_derivative_term_by_hand(params: ControlParams) -> None:
         assert ctrl.tau_nm == pytest.approx(current * kt, rel=1e-12, abs=1e-15)
         assert ctrl.tau_fb_nm == pytest.approx(-u, rel=1e-12, abs=1e-15)
         assert ctrl.phi_d == phi_p  # no outer-loop compensation
+
+
+def test_reset_clamps_into_the_limit_and_refuses_non_finite(params: ControlParams) -> None:
+    lim = params.current_limit_a
+    ctrl = PlaneController(params)
+    for asked, expect in ((1e9, lim), (-1e9, -lim), (float("nan"), 0.0), (float("-inf"), 0.0)):
+        ctrl.reset(asked)
+        assert ctrl.current_a == expect, asked

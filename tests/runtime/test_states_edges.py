@@ -16,7 +16,7 @@ def test_a_fault_during_the_stop_ramp_ends_the_run_as_a_fault() -> None:
     sm.fault(k + 1, "tilt_limit: test")
     assert sm.state is State.FAULT and sm.done
     assert sm.end_reason == "fault" and sm.fault_cycle == k + 1
-    assert sm.current_scale((k + 1) * DT) == 0.0 and not sm.drives_enabled
+    assert sm.current_scale((k + 1) * DT) == 0.0 and sm.drives_enabled is False
 
 
 def test_the_stop_ramp_goes_linearly_to_zero_and_stays_there() -> None:

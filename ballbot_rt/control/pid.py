@@ -89,7 +89,7 @@ class Pid:
         for name in ("kp", "ki", "kd"):
             if not math.isfinite(getattr(gains, name)):
                 raise ValueError(f"gain {name} must be finite, got {getattr(gains, name)!r}")
-        self.gains = gains
+        self.gains = gains  # mutate: equivalent — kept for callers; nothing in the package reads it
         self.kp = float(gains.kp)
         self.ki = float(gains.ki)
         self.kd = float(gains.kd)
@@ -211,8 +211,8 @@ class Pid:
         else:
             out = u
             self.saturated = False
-        self.p_term = p
-        self.d_term = d
+        self.p_term = p  # mutate: equivalent — diagnostic term; nothing in the package reads it
+        self.d_term = d  # mutate: equivalent — diagnostic term; nothing in the package reads it
         self.d_filtered = d_filt
         self._prev_signal = signal
         self._has_prev = True

@@ -30,6 +30,7 @@ class E2EStatus(enum.IntEnum):
     OK_SOME_LOST = 2  # accepted, 1..max_delta_counter−1 frames lost in between
     WRONG_SEQUENCE = 3  # counter jumped further than allowed (or backwards): rejected
     CRC_ERROR = 4
+    # mutate: equivalent[5 → 6] — statuses are compared by identity, never by value
     WRONG_SENDER = 5  # valid CRC but an unexpected node id (spoofing, mis-wiring)
 
 

@@ -60,3 +60,19 @@ def test_the_integrator_is_clamped_at_both_limits(sign: float) -> None:
         pid.update(sign * 1.0, 0.0)
     assert pid.i_term == sign * 0.3
     assert pid.output == sign * 0.3
+
+
+def test_a_non_finite_sample_holds_the_last_output_inside_the_window() -> None:
+    pid = Pid(PidGains(kp=1.0), DT, output_limit=10.0)
+    assert pid.update(3.0, 0.0) == 3.0 and pid.valid and not pid.saturated
+    out = pid.update(math.nan, 0.0, out_min=-1.0, out_max=1.0)  # held 3.0, window ±1
+    assert out == 1.0 and pid.output == 1.0
+    assert not pid.valid and pid.saturated
+    assert pid.update(0.5, 0.0) == 0.5 and pid.valid and not pid.saturated
+
+
+def test_reset_clears_saturation() -> None:
+    pid = Pid(PidGains(kp=100.0), DT, output_limit=0.5)
+    assert pid.update(1.0, 0.0) == 0.5 and pid.saturated
+    pid.reset()
+    assert not pid.saturated and pid.valid and pid.output == 0.0

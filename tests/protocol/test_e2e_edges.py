@@ -68,3 +68,10 @@ def test_a_new_receiver_has_lost_nothing() -> None:
     rx = E2EReceiver(SENDER, 3)
     assert rx.lost == 0 and rx.last_counter is None
     assert rx.check(True, 9, SENDER) is E2EStatus.OK and rx.lost == 0
+
+
+def test_counters_are_taken_modulo_16() -> None:
+    rx = E2EReceiver(SENDER, 2)
+    assert rx.check(True, 16 + 4, SENDER) is E2EStatus.OK and rx.last_counter == 4
+    assert rx.check(True, 5, SENDER) is E2EStatus.OK
+    assert rx.check(True, 32 + 5, SENDER) is E2EStatus.REPEATED

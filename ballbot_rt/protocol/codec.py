@@ -291,6 +291,7 @@ def frame_bits(dlc: int, *, stuffed: bool = True) -> int:
         raise ValueError(f"classic CAN DLC is 0..8, got {dlc}")
     bits = 47 + 8 * dlc
     if stuffed:
+        # mutate: equivalent[- → +] — 34 + 8·n ≡ 2 (mod 4): ±1 gives the same quotient
         bits += (34 + 8 * dlc - 1) // 4
     return bits
 

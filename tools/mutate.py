@@ -83,6 +83,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/runtime/test_link.py",
         "tests/runtime/test_link_frames.py",
         "tests/runtime/test_safe_stop_wire.py",
+        "tests/runtime/test_plan_index.py",
         "tests/runtime/test_faults.py",
     ),
     "ballbot_rt/runtime/states.py": (

@@ -238,7 +238,6 @@ class PlaneController:
                 s_tau = self.tau_fb_nm * self._inv_fc_torque
                 # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
                 s_tau = 1.0 if s_tau > 1.0 else (-1.0 if s_tau < -1.0 else s_tau)
-                # mutate: equivalent[* → /] — w · sgn = w / sgn for sgn = ±1
                 sigma = w * sgn_v + (1.0 - w) * s_tau
             tau_fc = self._fc_nm * sigma
         tau_off = tau_ff_used + tau_fc

@@ -394,6 +394,21 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 codec=codec,
                 **({"clock": sim_view.now_s} if sim_view is not None else {}),
             )
+        # From the moment the run dir exists a SIGINT/SIGTERM is the run's controlled stop
+        # (held until the loop exists, then handed to it): never a half-made run dir.
+        stop_pending: list[str] = []
+        loop_ref: list[ControlLoop] = []
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            why = signal.Signals(signum).name
+            if loop_ref:
+                loop_ref[0].request_stop(why)
+            else:
+                stop_pending.append(why)
+
+        if opts.install_signal_handlers and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old_handlers[sig] = signal.signal(sig, on_signal)
         name = opts.run_name or (Path(opts.plan_path).stem if opts.plan_path else opts.mode)
         run_dir = make_run_dir(opts.log_dir, name)
         chan_name = str(channel or cfg.can.channel)
@@ -402,6 +417,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
         polled = spec.lockstep or opts.clock is not None
         poll = robot.poll if (robot is not None and polled) else None
         loop = ControlLoop(cfg, link, spec, tel, poll=poll, clock=clock)
+        loop_ref.append(loop)
+        if stop_pending:
+            loop.request_stop(stop_pending[0])
         if robot is not None and poll is None:
             sim_thread = threading.Thread(
                 target=_serve, args=(robot, sim_stop, sim_view), name="ballbot-sim", daemon=True
@@ -410,11 +428,6 @@ def run_session(opts: SessionOptions) -> SessionResult:
         if opts.status is not None:
             status = _StatusLine(opts.status, tel, sim_clock)
             status.start()
-        if opts.install_signal_handlers and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old_handlers[sig] = signal.signal(
-                    sig, lambda signum, _frame: loop.request_stop(signal.Signals(signum).name)
-                )
         if not spec.lockstep:
             # Threads waiting in recv() get the GIL back only at the interpreter's switch
             # interval (5 ms by default: 2.5 periods at 500 Hz) while another thread (the

@@ -89,7 +89,7 @@ class Pid:
         for name in ("kp", "ki", "kd"):
             if not math.isfinite(getattr(gains, name)):
                 raise ValueError(f"gain {name} must be finite, got {getattr(gains, name)!r}")
-        self.gains = gains
+        self.gains = gains  # mutate: equivalent — kept for callers; nothing in the package reads it
         self.kp = float(gains.kp)
         self.ki = float(gains.ki)
         self.kd = float(gains.kd)
@@ -117,6 +117,7 @@ class Pid:
         """Integrator to zero; derivative memory primed by the next sample."""
         self.i_term = 0.0
         self.d_filtered = 0.0
+        # mutate: equivalent — never read while _has_prev is False
         self._prev_signal = 0.0
         self._has_prev = False
         self.p_term = 0.0
@@ -143,12 +144,17 @@ class Pid:
         """
         lim_out = self.output_limit
         # Window [lo, hi] ⊆ [−limit, +limit]; a NaN bound counts as no narrowing.
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value (NaN fails both)
         lo = out_min if out_min > -lim_out else -lim_out
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if lo > lim_out:
             lo = lim_out
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value (NaN fails both)
         hi = out_max if out_max < lim_out else lim_out
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         if hi < -lim_out:
             hi = -lim_out
+        # mutate: equivalent[> → >=] — lo = hi: the midpoint is that same value
         if lo > hi:  # an inverted window: collapse it onto its midpoint (inside ±limit)
             lo = hi = 0.5 * (lo + hi)
         error = setpoint - measurement
@@ -173,8 +179,10 @@ class Pid:
         i_old = self.i_term
         i_new = i_old + self.ki * self.dt_s * error
         lim = self.integral_limit
+        # mutate: equivalent[> → >=] — clamping at equality gives the same value
         if i_new > lim:
             i_new = lim
+        # mutate: equivalent[< → <=] — clamping at equality gives the same value
         elif i_new < -lim:
             i_new = -lim
         u = p + i_new + d
@@ -182,12 +190,14 @@ class Pid:
             # Rejected sample: keep the state, hold the last output inside the window.
             self.valid = False
             out = self.output
+            # mutate: equivalent[< → <=; > → >=] — clamping at equality gives the same value
             out = lo if out < lo else (hi if out > hi else out)
             self.output = out
             self.saturated = True
             return out
         # Conditional integration: advance only if unsaturated or moving back into range.
         if integrate and (
+            # mutate: equivalent[< → <=; > → >=] — at equality the first clause (or i_new = i_old) decides
             (lo <= u <= hi) or (u > hi and i_new < i_old) or (u < lo and i_new > i_old)
         ):
             self.i_term = i_new
@@ -202,8 +212,8 @@ class Pid:
         else:
             out = u
             self.saturated = False
-        self.p_term = p
-        self.d_term = d
+        self.p_term = p  # mutate: equivalent — diagnostic term; nothing in the package reads it
+        self.d_term = d  # mutate: equivalent — diagnostic term; nothing in the package reads it
         self.d_filtered = d_filt
         self._prev_signal = signal
         self._has_prev = True

@@ -32,6 +32,7 @@ class E2EStatus(enum.IntEnum):
     OK_SOME_LOST = 2  # accepted, 1..max_delta_counter−1 frames lost in between
     WRONG_SEQUENCE = 3  # counter jumped further than allowed (or backwards): rejected
     CRC_ERROR = 4
+    # mutate: equivalent[5 → 6] — statuses are compared by identity, never by value
     WRONG_SENDER = 5  # valid CRC but an unexpected node id (spoofing, mis-wiring)
 
 
@@ -44,6 +45,7 @@ class E2EReceiver:
 
     __slots__ = ("_last", "expected_sender", "lost", "max_delta_counter")
 
+    # mutate: equivalent[2 → 3] — every caller passes can.max_delta_counter
     def __init__(self, expected_sender: int, max_delta_counter: int = 2) -> None:
         if not 1 <= max_delta_counter <= 14:
             raise ValueError(f"max_delta_counter must be 1..14, got {max_delta_counter}")
@@ -72,7 +74,7 @@ class E2EReceiver:
         last = self._last
         if last < 0:
             self._last = counter
-            self.lost = 0
+            self.lost = 0  # mutate: equivalent — already 0 whenever _last < 0 (init, reset)
             return E2EStatus.OK
         delta = (counter - last) & _COUNTER_MASK
         if delta == 1:

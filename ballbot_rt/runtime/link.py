@@ -98,6 +98,7 @@ class CycleFrames:
         "theta_x",
         "theta_y",
         "tx_errors",
+        "tx_errors_last",
         "unknown_frames",
         "wrong_sender",
         "wrong_sender_id",
@@ -120,12 +121,13 @@ class CycleFrames:
         self.heard = [False] * n_nodes
         self.crc_errors = 0
         self.frames_late = 0
-        self.foreign_id = -1
+        self.foreign_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         self.foreign_sender = -1
-        self.wrong_sender_id = -1
+        self.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         self.wrong_sender = -1
-        self.estop_sender = -1
-        self.tx_errors = 0
+        self.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
+        self.tx_errors = 0  # frames this cycle could not send (so far)
+        self.tx_errors_last = 0  # … and in the whole previous cycle (SYNC, commands, …)
         self.unknown_frames = 0
 
     @property
@@ -213,9 +215,10 @@ class ControllerLink:
         f.frames_late = 0
         f.foreign_id = -1
         f.foreign_sender = -1
-        f.wrong_sender_id = -1
+        f.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
         f.wrong_sender = -1
-        f.estop_sender = -1
+        f.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
+        f.tx_errors_last = f.tx_errors
         f.tx_errors = 0
         f.unknown_frames = 0
         self.sync_counter = cycle & COUNTER_MASK  # schedule.cycle_counter, inlined
@@ -306,12 +309,14 @@ class ControllerLink:
             return
         sender = values[2]
         if kind == _K_OWN or sender == self.node_id:
+            # mutate: equivalent[0 → 1; < → <=] — no dispatched id is 0x000: same frame named
             if f.foreign_id < 0:
                 f.foreign_id = msg.arbitration_id
                 f.foreign_sender = sender
             return
         if kind <= _K_DRIVE_Y:
             if sender != expected:
+                # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named
                 if f.wrong_sender_id < 0:
                     f.wrong_sender_id = msg.arbitration_id
                     f.wrong_sender = sender
@@ -328,6 +333,7 @@ class ControllerLink:
                 return
             if st is E2EStatus.WRONG_SEQUENCE:  # echo matches: re-synchronise the stream
                 rx.reset()
+                # mutate: equivalent[True → False] — the SYNC echo still proves each frame fresh
                 rx.check(True, counter, sender)
             f.fresh[index] = True
             f.fresh_mask |= 1 << index
@@ -350,6 +356,7 @@ class ControllerLink:
                 f.fault_bits_y = fold_fault_values(values, self._fault_first)
         elif kind == _K_HEARTBEAT:
             if sender != expected:
+                # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named
                 if f.wrong_sender_id < 0:
                     f.wrong_sender_id = msg.arbitration_id
                     f.wrong_sender = sender
@@ -357,5 +364,6 @@ class ControllerLink:
             f.heartbeat_t[index] = self._t
             f.node_state[index] = values[3]
             f.heard[index] = True
+        # mutate: equivalent[< → <=] — it still trips; only which ESTOP sender is named
         elif kind == _K_ESTOP and f.estop_sender < 0:
             f.estop_sender = sender

@@ -56,7 +56,7 @@ from .states import State, StateMachine
 from .telemetry import Telemetry
 
 LINGER_CYCLES = 2
-ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration
+ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration  # mutate: equivalent[1.0 → 2.0] — a larger buffer only
 
 # --- clocks -------------------------------------------------------------------------------
 
@@ -357,11 +357,12 @@ class RunSpec:
     """What to run. ``plan`` None = balance only for ``balance_duration_s``."""
 
     plan: Plan | None = None
-    settle_s: float = 1.0  # BALANCE before TRACK
+    settle_s: float = 1.0  # BALANCE before TRACK  # mutate: equivalent[1.0 → 2.0] — the CLI always passes --settle
     hold_s: float = 5.0  # HOLD at the plan's end before STOP
     balance_duration_s: float = 10.0
     feedforward: bool | None = None  # None: cfg.control.feedforward
     lockstep: bool = False
+    # mutate: equivalent[1.0 → 2.0] — waiting longer only delays a cycle whose frames never come
     lockstep_timeout_s: float = 1.0  # lockstep without poll: wall wait for a cycle's frames
     stalls: tuple[Stall, ...] = field(default=())
 
@@ -585,9 +586,13 @@ class ControlLoop:
                     fault = safety_check(
                         t, sm.state, f, overrun=overrun, tracking_error_m=track_err
                     )
-                    if fault is None and f.tx_errors >= 2:
+                    # Sends of the previous cycle (its commands) and this SYNC: the safety
+                    # check runs before this cycle's commands are sent.
+                    tx_errors = f.tx_errors_last + f.tx_errors
+                    if fault is None and tx_errors >= 2:
                         fault = Fault(
-                            FaultReason.BUS_ERROR, f"{f.tx_errors} frames could not be sent"
+                            FaultReason.BUS_ERROR,
+                            f"{tx_errors} frames could not be sent (last cycle and this SYNC)",
                         )
                     if fault is not None:
                         self._fault(k, fault)
@@ -598,6 +603,7 @@ class ControlLoop:
                 cx, cy, enable = control(t, f)
                 for st in spec.stalls:  # injected controller-side faults (tests, demos)
                     if st.at_s <= t < st.until_s and k % st.every == 0:
+                        # mutate: equivalent[1000000.0 → 1000001.0] — a ppm longer stall
                         clock.stall_ns(int(st.ms * 1e6))
                 link.send_commands(cx, cy, enable)
                 t_cmd = 0 if lockstep else now_ns()

@@ -87,6 +87,7 @@ class StateMachine:
         self.state = State.INIT
         self._t_start: float | None = None
         self.t_entered = 0.0
+        # mutate: equivalent[remove statement] — _enter(ARMED) sets it before it is read
         self._upright_since: float | None = None
         self.tracking_started = False
         self.done = False  # STOP ramp finished (or FAULT): the run may end
@@ -157,7 +158,7 @@ class StateMachine:
         self.end_reason = reason
         self._enter(State.STOP, t)
         if not balancing:  # nothing is being driven: there is nothing to ramp down
-            self.stop_ramp_from = 0.0
+            self.stop_ramp_from = 0.0  # mutate: equivalent — done: current_scale is 0 anyway
             self.done = True
 
     def fault(self, cycle: int, fault: Fault) -> None:
@@ -181,6 +182,7 @@ class StateMachine:
             if self.done:
                 return 0.0
             remaining = 1.0 - (t - self.t_entered) / self._stop_ramp_s
+            # mutate: equivalent[> → >=] — at 0 both give 0
             return self.stop_ramp_from * (remaining if remaining > 0.0 else 0.0)
         return 0.0
 

@@ -288,9 +288,13 @@ def test_signal_in_the_first_moments_of_a_process(tmp_path: Path, sig, delay_s: 
             proc.wait()
     assert proc.returncode == 0, err
     assert "Traceback" not in err and len(err.splitlines()) <= 1, err
-    if err or delay_s < 0.1:  # imports alone take longer: surely still starting up
+    if err:  # still starting up: one line, nothing written
         assert err == f"stopped by {sig.name} during start-up: nothing was started\n"
         assert not any(tmp_path.iterdir())
+    else:  # the loop had taken over (start-up can be that fast): a controlled stop
+        (run_dir,) = tmp_path.iterdir()
+        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        assert summary["end"] in (sig.name, "completed"), summary["end"]
     assert no_temp_files(tmp_path)
 
 

@@ -14,6 +14,17 @@ from ballbot_rt.planner.planfile import Plan, load_plan
 from ballbot_rt.runtime.loop import RunSpec
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def _cyclic_messages() -> tuple[str, ...]:
+    from ballbot_rt.config import load_config
+    from ballbot_rt.protocol.codec import Codec
+
+    return Codec.from_config(load_config()).schedule.answers
+
+
+#: The cyclic answers of a cycle as the DBC's schedule derives them (protocol/schedule.py).
+CYCLIC_MESSAGES = _cyclic_messages()
 PLANS = REPO / "plans"
 
 

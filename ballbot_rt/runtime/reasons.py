@@ -79,7 +79,10 @@ class FaultReason(enum.Enum):
         EstopReason.ARM_TIMEOUT,
         "nodes not ready or robot not upright within `arm_timeout_s`",
     )
-    BUS_ERROR = (EstopReason.BUS_ERROR, "receiving failed, or two frames in a cycle not sent")
+    BUS_ERROR = (
+        EstopReason.BUS_ERROR,
+        "receiving failed, or two frames not sent (the last cycle's and this SYNC)",
+    )
     INTERNAL_ERROR = (
         EstopReason.INTERNAL_ERROR,
         "an unexpected exception in the loop (drives commanded safe first)",

@@ -69,14 +69,17 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/runtime/test_safety_boundaries.py",
         "tests/runtime/test_heartbeat_nodes.py",
         "tests/runtime/test_safe_stop_wire.py",
+        "tests/runtime/test_fault_reasons.py",
         "tests/runtime/test_faults.py",
     ),
     "ballbot_rt/runtime/loop.py": (
         "tests/runtime/test_clocks.py",
+        "tests/runtime/test_sim_time.py",
         "tests/runtime/test_safe_stop_wire.py",
         "tests/runtime/test_plan_index.py",
         "tests/runtime/test_faults.py",
         "tests/runtime/test_bus_errors.py",
+        "tests/runtime/test_fault_reasons.py",
         "tests/runtime/test_lockstep.py",
     ),
     "ballbot_rt/runtime/link.py": (
@@ -99,7 +102,7 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/control/test_laws_edges.py",
         "tests/control/test_laws.py",
         "tests/runtime/test_plan_index.py",
-        "tests/control/test_closed_loop.py",
+        "tests/gains/test_closed_loop.py",
     ),
     "ballbot_rt/control/pid.py": (
         "tests/control/test_pid_edges.py",

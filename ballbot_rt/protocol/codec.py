@@ -402,6 +402,7 @@ _DIRECT_CODES = {
     (8, False): "Q",
     (8, True): "q",
 }
+# mutate: equivalent[8 → 9] — a piece is taken only if it fits: no 9-byte piece ever does
 _PIECES = (8, 4, 2, 1)
 
 

@@ -117,6 +117,7 @@ class CycleFrames:
         self.drive_state_x = self.drive_state_y = 0
         self.fault_bits_x = self.fault_bits_y = 0
         self.heartbeat_t = [-math.inf] * n_nodes  # cycle time of the last heartbeat
+        # mutate: equivalent[1 → 2] — any value but NodeState.FAULT means "no fault reported"
         self.node_state = [-1] * n_nodes
         self.heard = [False] * n_nodes
         self.crc_errors = 0
@@ -159,6 +160,7 @@ class ControllerLink:
         self.node_names = tuple(n for n in nodes if n != CONTROLLER)
         self._counts_to_rad = _TWO_PI / cfg.drive.encoder_counts_per_rev
         self.frames = CycleFrames(len(self.node_names))
+        # mutate: equivalent[0 → 1] — begin_cycle sets it before any frame is sent or read
         self.sync_counter = 0
         self.rx_total = 0
         self.tx_errors_total = 0
@@ -198,7 +200,7 @@ class ControllerLink:
         self._msg_estop = estop.message(bytes(estop.dlc))
         self._hb_counter = 0
         self._estop_counter = 0
-        self._t = 0.0
+        self._t = 0.0  # mutate: equivalent — begin_cycle sets it before any frame is read
 
     # --- per cycle ------------------------------------------------------------------------
 
@@ -216,6 +218,7 @@ class ControllerLink:
         f.foreign_id = -1
         f.foreign_sender = -1
         f.wrong_sender_id = -1  # mutate: equivalent[1 → 2] — any negative id means none
+        # mutate: equivalent — read only together with wrong_sender_id, reset above
         f.wrong_sender = -1
         f.estop_sender = -1  # mutate: equivalent[1 → 2] — any negative sender means none
         f.tx_errors_last = f.tx_errors

@@ -96,3 +96,34 @@ def test_frame_bits_classic_can_only() -> None:
     for bad in (-1, 9, 64):
         with pytest.raises(ValueError, match="DLC"):
             frame_bits(bad)
+
+
+@pytest.mark.parametrize(
+    ("signal_line", "extra", "problem"),
+    [
+        (' SG_ F : 16|32@1- (1,0) [0|0] "" B', "SIG_VALTYPE_ 20 F : 1;\n", "IEEE float"),
+        (' SG_ _F : 16|8@1+ (1,0) [0|255] "" B', "", "Python identifiers"),
+        (' SG_ lambda : 16|8@1+ (1,0) [0|255] "" B', "", "Python identifiers"),
+        (' SG_ 9F : 16|8@1+ (1,0) [0|255] "" B', "", ""),
+    ],
+)
+def test_codec_refuses_signals_it_cannot_generate(
+    tmp_path, signal_line: str, extra: str, problem: str
+) -> None:
+    """Float signals and names that are not plain identifiers are refused at load."""
+    from ballbot_rt.errors import BallbotError
+
+    text = (
+        EDGES_DBC.split(" SG_ K :", 1)[0]
+        + signal_line
+        + "\n\n"
+        + extra
+        + (
+            'BA_DEF_ BO_  "E2EDataID" INT 0 65535;\nBA_DEF_DEF_  "E2EDataID" 0;\n'
+            'BA_ "E2EDataID" BO_ 20 4242;\n'
+        )
+    )
+    path = tmp_path / "bad.dbc"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(BallbotError, match=problem):
+        Codec.from_dbc(path)

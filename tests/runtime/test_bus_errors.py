@@ -64,3 +64,4 @@ def test_frames_that_cannot_be_sent_are_named_a_bus_error(
 ) -> None:
     res = _failing_bus_run(hw, tmp_path, monkeypatch)
     assert res.summary["fault"]["reason"].split(":", 1)[0] == "bus_error"
+    assert res.summary["frames"]["tx_errors"] >= 2  # the failed sends are counted

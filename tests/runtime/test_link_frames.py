@@ -98,3 +98,16 @@ def test_a_cyclic_frame_of_the_wrong_length_counts_as_a_crc_error(
     f = link.frames
     assert f.crc_errors == 1 and link.crc_errors_total == 1
     assert not f.fresh[0]
+
+
+def test_heartbeat_from_a_wrong_sender_names_that_sender(link_and_other, hw: HwConfig) -> None:
+    """A heartbeat on a node's id carrying another node id: the link records who sent it."""
+    link, other, codec = link_and_other
+    rogue = 9  # no configured node has it
+    hb = codec.schedule.heartbeats["imu"]
+    link.begin_cycle(0, 0.0)
+    send(other, codec, hb, 1, rogue, 2)
+    link.drain()
+    f = link.frames
+    assert f.wrong_sender_id == codec[hb].frame_id and f.wrong_sender == rogue
+    assert f.heard == [False] * len(link.node_names)  # and it does not count as heard

@@ -85,6 +85,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "ballbot_rt/runtime/link.py": (
         "tests/runtime/test_link.py",
         "tests/runtime/test_link_frames.py",
+        "tests/runtime/test_bus_errors.py",
         "tests/runtime/test_safe_stop_wire.py",
         "tests/runtime/test_plan_index.py",
         "tests/runtime/test_faults.py",

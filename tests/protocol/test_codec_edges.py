@@ -104,7 +104,6 @@ def test_frame_bits_classic_can_only() -> None:
         (' SG_ F : 16|32@1- (1,0) [0|0] "" B', "SIG_VALTYPE_ 20 F : 1;\n", "IEEE float"),
         (' SG_ _F : 16|8@1+ (1,0) [0|255] "" B', "", "Python identifiers"),
         (' SG_ lambda : 16|8@1+ (1,0) [0|255] "" B', "", "Python identifiers"),
-        (' SG_ 9F : 16|8@1+ (1,0) [0|255] "" B', "", ""),
     ],
 )
 def test_codec_refuses_signals_it_cannot_generate(

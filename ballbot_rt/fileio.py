@@ -73,6 +73,26 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def read_npy_header(fp: Any) -> tuple[tuple[int, ...], bool, Any]:
+    """(shape, fortran_order, dtype) of one untrusted ``.npy`` stream; ValueError otherwise.
+
+    numpy's header parser (``ast``, ``tokenize``) raises many kinds of errors on damaged
+    text; the header is at most 10 000 characters (its ``max_header_size``). The one
+    place both untrusted ``.npz`` readers (plans, run dirs) parse a header.
+    """
+    from numpy.lib import format as npy_format
+
+    try:
+        version = npy_format.read_magic(fp)
+        if version == (1, 0):
+            return npy_format.read_array_header_1_0(fp)
+        if version == (2, 0):
+            return npy_format.read_array_header_2_0(fp)
+    except Exception as exc:
+        raise ValueError(f"not a valid .npy header ({type(exc).__name__})") from None
+    raise ValueError(f"unsupported .npy version {version}")
+
+
 def read_npz(path: str | Path, *, max_bytes: int) -> dict[str, Any]:
     """Read every array of an ``.npz`` without trusting it: no pickles, nothing allocated
     beyond what the file really holds, at most ``max_bytes`` in all.
@@ -98,13 +118,10 @@ def read_npz(path: str | Path, *, max_bytes: int) -> dict[str, Any]:
             for info in infos:
                 name = info.filename.removesuffix(".npy")
                 with zf.open(info) as fh:
-                    version = npy_format.read_magic(fh)
-                    if version == (1, 0):
-                        shape, _fortran, dtype = npy_format.read_array_header_1_0(fh)
-                    elif version == (2, 0):
-                        shape, _fortran, dtype = npy_format.read_array_header_2_0(fh)
-                    else:
-                        raise ValueError(f"{info.filename}: unsupported .npy version {version}")
+                    try:
+                        shape, _fortran, dtype = read_npy_header(fh)
+                    except ValueError as exc:
+                        raise ValueError(f"{info.filename}: {exc}") from None
                     if dtype.hasobject:
                         raise ValueError(f"{info.filename}: object arrays are not allowed")
                     count = 1

@@ -52,7 +52,7 @@ import numpy as np
 
 from ..config import MAX_RATE_HZ, MODEL_BOUNDS, Limits
 from ..errors import PlanError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, read_npy_header
 
 SCHEMA = "ballbot-plan/1"
 COLUMNS = ("phi", "dphi", "ddphi", "theta", "dtheta", "pos", "vel", "tau_ff")
@@ -464,18 +464,9 @@ def _read_npy(
     where = f"{src}: field '{name}'"
     with zf.open(info) as fp:
         try:
-            version = np.lib.format.read_magic(fp)
-            if version == (1, 0):
-                got_shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
-            elif version == (2, 0):
-                got_shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
-            else:
-                raise PlanError(f"{where}: unsupported .npy version {version}")
-        except PlanError:
-            raise
-        except Exception as exc:  # numpy's header parser (ast, tokenize) on untrusted text;
-            # the header is at most 10 000 characters (read_array_header's max_header_size)
-            raise PlanError(f"{where}: not a valid .npy header ({type(exc).__name__})") from None
+            got_shape, fortran, dtype = read_npy_header(fp)
+        except ValueError as exc:
+            raise PlanError(f"{where}: {exc}") from None
         header_end = fp.tell()
         if shape is None:  # meta: a 0-d unicode string
             if got_shape != () or dtype.kind != "U" or dtype.hasobject:

@@ -228,6 +228,20 @@ def _billion_rows(d: Path) -> None:
         zf.writestr("t.npy", header.getvalue() + bytes(8))
 
 
+def _untokenizable_header(d: Path) -> None:
+    """t.npy's header text holds an unterminated string: numpy's parser raises TokenError."""
+    text = b"{'descr': '<f8', 'fortran_order': False, 'shape': (3,), " + b"'" * 3 + b"}"
+    text += b" " * (117 - len(text) - 10) + b"\n"
+    npy = b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text + bytes(24)
+    path = d / "telemetry.npz"
+    with zipfile.ZipFile(path) as zf:
+        members = {n: zf.read(n) for n in zf.namelist() if n != "t.npy"}
+    with zipfile.ZipFile(path, "w") as zf:
+        for n, data in members.items():
+            zf.writestr(n, data)
+        zf.writestr("t.npy", npy)
+
+
 def _nested(d: Path) -> None:
     (d / "summary.json").write_text("[" * 100_000 + "]" * 100_000)
 
@@ -280,6 +294,7 @@ REPORT_CASES: dict[str, tuple[Callable[[Path], None], str]] = {
         "column 't': not numbers",
     ),
     "telemetry billion-row header": (_billion_rows, "header claims (1000000000,)"),
+    "telemetry header not parseable": (_untokenizable_header, "not a valid .npy header"),
     "telemetry meta not JSON": (
         lambda d: _telemetry(d, lambda a: a.update(meta=np.array("{nope"))),
         "unreadable telemetry",

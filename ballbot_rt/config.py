@@ -463,6 +463,14 @@ def _cross_check(cfg: HwConfig) -> None:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
 
 
+def _looks_numeric(text: str) -> bool:
+    """A string Python reads as a number (``1e3``) that YAML 1.1 left as text."""
+    try:
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -493,7 +501,10 @@ def _check_value(tp: Any, value: Any, src: str, key: str, meta: dict[str, Any]) 
         return out
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(src, key, f"expected a number, got {_show(value)}")
+            hint = ""
+            if isinstance(value, str) and _looks_numeric(value):  # YAML 1.1: 1e3 is a string
+                hint = " (YAML reads a number with an exponent only with a dot and a sign: 1.0e+3)"
+            raise ConfigError(src, key, f"expected a number, got {_show(value)}{hint}")
         try:
             value = float(value)
         except OverflowError:

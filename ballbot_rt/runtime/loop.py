@@ -516,13 +516,16 @@ class ControlLoop:
         r_ball = self._r_ball_m
         rate_hz = self._rate_hz
         safety_check = self.safety.check
-        control, record, step_state = self._control, self._record, self._step_state
+        record, step_state = self._record, self._step_state
+        update_x, update_y = self._update_x, self._update_y
         poll = self.poll
         lockstep_wait_ns = int(spec.lockstep_timeout_s * 1e9)
         hb_every = self._hb_every
         rows = self._rows
         last_row = self._plan_rows - 1
-        TRACK, FAULT = State.TRACK, State.FAULT
+        BALANCE, TRACK, HOLD, STOP, FAULT = (
+            State.BALANCE, State.TRACK, State.HOLD, State.STOP, State.FAULT,
+        )  # fmt: skip
         col_late, col_collect, col_compute = self._col_late, self._col_collect, self._col_compute
         overrun = False
         overruns = 0
@@ -600,7 +603,29 @@ class ControlLoop:
                     step_state(t, k, f, track_err)
 
                 # --- control and write -----------------------------------------------------
-                cx, cy, enable = control(t, f)
+                state = sm.state  # the control laws while balancing, scaled by the STOP ramp
+                if (
+                    state is BALANCE
+                    or state is TRACK
+                    or state is HOLD
+                    or (state is STOP and not sm.done)
+                ):
+                    cx = update_x(
+                        f.phi_x, f.dphi_x, f.theta_x, f.dtheta_x,
+                        ref.phi_x, ref.dphi_x, ref.th_x, ref.dth_x, ref.tau_x,
+                    )  # fmt: skip
+                    cy = update_y(
+                        f.phi_y, f.dphi_y, f.theta_y, f.dtheta_y,
+                        ref.phi_y, ref.dphi_y, ref.th_y, ref.dth_y, ref.tau_y,
+                    )  # fmt: skip
+                    scale = sm.current_scale(t)
+                    if scale != 1.0:
+                        cx *= scale
+                        cy *= scale
+                    enable = True
+                else:
+                    cx = cy = 0.0
+                    enable = state is State.ARMED
                 for st in spec.stalls:  # injected controller-side faults (tests, demos)
                     if st.at_s <= t < st.until_s and k % st.every == 0:
                         # mutate: equivalent[1000000.0 → 1000001.0] — a ppm longer stall
@@ -692,32 +717,6 @@ class ControlLoop:
             self._entered(new, prev, t, f, track_err)
         if new is State.HOLD:
             self._final_err = track_err  # the last HOLD cycle's error is the final one
-
-    def _control(self, t: float, f: CycleFrames) -> tuple[float, float, bool]:
-        """The control laws while balancing (scaled by the STOP ramp); else zero current."""
-        sm = self.sm
-        state = sm.state
-        if (
-            state is State.BALANCE
-            or state is State.TRACK
-            or state is State.HOLD
-            or (state is State.STOP and not sm.done)
-        ):
-            ref = self.ref
-            cx = self._update_x(
-                f.phi_x, f.dphi_x, f.theta_x, f.dtheta_x,
-                ref.phi_x, ref.dphi_x, ref.th_x, ref.dth_x, ref.tau_x,
-            )  # fmt: skip
-            cy = self._update_y(
-                f.phi_y, f.dphi_y, f.theta_y, f.dtheta_y,
-                ref.phi_y, ref.dphi_y, ref.th_y, ref.dth_y, ref.tau_y,
-            )  # fmt: skip
-            scale = sm.current_scale(t)
-            if scale != 1.0:
-                cx *= scale
-                cy *= scale
-            return cx, cy, True
-        return 0.0, 0.0, state is State.ARMED
 
     def _record(
         self,

@@ -38,7 +38,8 @@ from ballbot_rt.config import load_config  # noqa: E402
 from ballbot_rt.planner.planfile import load_plan  # noqa: E402
 from ballbot_rt.protocol.codec import Codec  # noqa: E402
 from ballbot_rt.runtime import rtsetup  # noqa: E402
-from ballbot_rt.runtime.loop import MonotonicClock, RunSpec  # noqa: E402
+from ballbot_rt.runtime.clocks import MonotonicClock  # noqa: E402
+from ballbot_rt.runtime.loop import RunSpec  # noqa: E402
 
 
 def pct(values_us: np.ndarray) -> str:

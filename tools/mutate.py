@@ -72,9 +72,12 @@ MODULES: dict[str, tuple[str, ...]] = {
         "tests/runtime/test_fault_reasons.py",
         "tests/runtime/test_faults.py",
     ),
-    "ballbot_rt/runtime/loop.py": (
+    "ballbot_rt/runtime/clocks.py": (
         "tests/runtime/test_clocks.py",
         "tests/runtime/test_sim_time.py",
+    ),
+    "ballbot_rt/runtime/loop.py": (
+        "tests/runtime/test_clocks.py",
         "tests/runtime/test_safe_stop_wire.py",
         "tests/runtime/test_plan_index.py",
         "tests/runtime/test_faults.py",

@@ -44,17 +44,9 @@ from ..errors import EXIT_RECORDS_INCOMPLETE, UsageError
 from ..protocol.bus import id_filters, open_bus
 from ..protocol.codec import Codec
 from ..runtime import rtsetup
+from ..runtime.clocks import MonotonicClock, SimTimeClock, SimTimeView, SimulatedClock
 from ..runtime.link import ControllerLink
-from ..runtime.loop import (
-    ControlLoop,
-    MonotonicClock,
-    RunResult,
-    RunSpec,
-    SimTimeClock,
-    SimTimeView,
-    SimulatedClock,
-    Stall,
-)
+from ..runtime.loop import ControlLoop, RunResult, RunSpec, Stall
 from ..runtime.reasons import Fault, FaultReason
 from ..runtime.safety import check_plan_matches_model
 from ..runtime.states import State

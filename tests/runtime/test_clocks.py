@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from ballbot_rt.runtime.loop import MonotonicClock, SimulatedClock
+from ballbot_rt.runtime.clocks import MonotonicClock, SimulatedClock
 
 
 def test_monotonic_sleep_until_never_returns_early() -> None:

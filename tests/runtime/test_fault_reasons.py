@@ -20,8 +20,9 @@ import pytest
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol.codec import Codec
 from ballbot_rt.protocol.constants import EstopReason, NodeState
+from ballbot_rt.runtime.clocks import SimulatedClock
 from ballbot_rt.runtime.link import ControllerLink
-from ballbot_rt.runtime.loop import SimulatedClock, Stall
+from ballbot_rt.runtime.loop import Stall
 from ballbot_rt.runtime.reasons import Fault, FaultReason
 from ballbot_rt.sim import nodes as sim_nodes
 

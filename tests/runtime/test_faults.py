@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from ballbot_rt.config import HwConfig
-from ballbot_rt.runtime.loop import SimulatedClock, Stall
+from ballbot_rt.runtime.clocks import SimulatedClock
+from ballbot_rt.runtime.loop import Stall
 from ballbot_rt.runtime.states import State
 
 from .conftest import session, tweak

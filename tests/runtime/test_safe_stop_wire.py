@@ -17,7 +17,8 @@ import pytest
 from ballbot_rt.app.session import SessionResult
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol.constants import EstopReason
-from ballbot_rt.runtime.loop import SimulatedClock, Stall
+from ballbot_rt.runtime.clocks import SimulatedClock
+from ballbot_rt.runtime.loop import Stall
 
 from .conftest import session, tweak
 from .wire import WireCycle, wire_cycles

@@ -18,7 +18,7 @@ import pytest
 
 from ballbot_rt.app.session import _StatusLine, host_stall_lines, host_stalls_summary
 from ballbot_rt.config import HwConfig, config_to_dict
-from ballbot_rt.runtime.loop import SimTimeClock
+from ballbot_rt.runtime.clocks import SimTimeClock
 from ballbot_rt.runtime.telemetry import Telemetry
 from ballbot_rt.sim.nodes import SimulatedRobot
 

@@ -176,6 +176,46 @@ class DriveConfig:
     current_lag_s: float = _f(default=0.0, ge=0.0, le=0.1)  # first-order lag of the current loop
 
 
+DRIVE_AXES: tuple[str, ...] = ("x", "y", "yaw")  # ``drives.axes`` names; x and y required
+MAX_GEAR_RATIO = 1000.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveAxisConfig:
+    """``drives.axes.<x|y|yaw>``: node id, motor torque constant, gear ratio, encoder scaling."""
+
+    node_id: int = _f(ge=0, le=127)  # ODrive 0..63 (checked per profile), CANopen 1..127
+    torque_constant_nm_per_a: float = _f(gt=0.0, le=100.0)  # motor N·m per motor A
+    gear_ratio: float = _f(gt=0.0, le=MAX_GEAR_RATIO)  # motor revolutions per ball revolution
+    direction: int = _f(default=1, ge=-1, le=1)  # +1 / −1: motor sense vs the project's θ
+    encoder_counts_per_rev: int = _f(default=0, ge=0, le=1 << 30)  # per motor rev (0: turns)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ODriveConfig:
+    """``drives.odrive``: CANSimple settings the drives must have (docs/DESIGN.md §9.2)."""
+
+    firmware: str = _f(default="0.6.11", choices=("0.6.11",))
+    encoder_request: str = _f(default="rtr_after_sync", choices=("rtr_after_sync",))
+    # axis.config.can.heartbeat_msg_rate_ms (ms → s); must be < safety.heartbeat_timeout_s
+    heartbeat_period_s: float = _f(default=0.02, ge=0.001, le=1.0)
+    # axis.config.watchdog_timeout the drives are set to (the simulator uses it)
+    watchdog_timeout_s: float = _f(default=0.05, gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
+    arm_grace_s: float = _f(default=0.1, gt=0.0, le=1.0)  # CLOSED_LOOP_CONTROL shown within
+    # endpoint ids of axis.config.enable_watchdog / .watchdog_timeout (firmware-specific,
+    # from its flat_endpoints.json); empty: the watchdog cannot be read back, `check` refuses
+    watchdog_endpoints: dict[str, int] = _f(default={})
+
+
+@dataclass(frozen=True, kw_only=True)
+class DrivesConfig:
+    """``drives:``: which profile the drives speak and each axis's parameters (§9)."""
+
+    profile: str = _f(default="native", choices=("native", "odrive", "cia402"))
+    axes: dict[str, DriveAxisConfig] = _f(default={})
+    odrive: ODriveConfig = _f(default=ODriveConfig())
+
+
 @dataclass(frozen=True, kw_only=True)
 class FaultSpec:
     """One ``sim.faults`` entry: its kind, start time ``at_s`` [s] and arguments."""
@@ -217,6 +257,7 @@ class HwConfig:
     can: CanConfig
     drive: DriveConfig
     sim: SimConfig
+    drives: DrivesConfig = field(default_factory=DrivesConfig)
     source: str = "<defaults>"  # file it was loaded from (not a YAML key)
 
     @property
@@ -461,6 +502,82 @@ def _cross_check(cfg: HwConfig) -> None:
         raise ConfigError(src, "can.heartbeat_period_s", "must be below safety.heartbeat_timeout_s")
     if cfg.drive.watchdog_s <= cfg.control.period_s:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
+    _check_drives(cfg)
+
+
+def _check_drives(cfg: HwConfig) -> None:
+    """The drive profile's axes, scaling and CAN ids (docs/DESIGN.md §9.1)."""
+    src = cfg.source
+    d = cfg.drives
+    if d.profile == "native":
+        if d.axes:
+            raise ConfigError(src, "drives.axes", "the native profile takes no axes (drive: …)")
+        return
+    for name in d.axes:
+        if name not in DRIVE_AXES:
+            raise ConfigError(src, f"drives.axes.{name}", f"expected one of {', '.join(DRIVE_AXES)}")
+    for name in ("x", "y"):
+        if name not in d.axes:
+            raise ConfigError(src, f"drives.axes.{name}", f"missing axis (profile {d.profile})")
+    for name, ax in d.axes.items():
+        key = f"drives.axes.{name}"
+        if ax.direction not in (-1, 1):
+            raise ConfigError(src, f"{key}.direction", f"expected 1 or -1, got {ax.direction}")
+        # The controller's current is the motor current: gear · Kt must be the
+        # ball-torque-per-ampere the gains and the planner assume.
+        kt_ball = ax.gear_ratio * ax.torque_constant_nm_per_a
+        if not math.isclose(kt_ball, cfg.limits.torque_per_amp_nm, rel_tol=0.01):
+            raise ConfigError(
+                src,
+                f"{key}.gear_ratio",
+                f"gear_ratio · torque_constant_nm_per_a = {kt_ball:g} N·m/A, but "
+                f"limits.torque_per_amp_nm = {cfg.limits.torque_per_amp_nm:g} (within 1 %)",
+            )
+    nodes = [ax.node_id for ax in d.axes.values()]
+    if len(set(nodes)) != len(nodes):
+        raise ConfigError(src, "drives.axes", "node ids must be unique")
+    if d.profile != "odrive":
+        return
+    from .protocol.profiles import odrive as _odrive  # the id arithmetic lives there
+
+    for name, ax in d.axes.items():
+        if ax.node_id > _odrive.MAX_NODE_ID:
+            raise ConfigError(
+                src, f"drives.axes.{name}.node_id", f"ODrive node ids are 0..63, got {ax.node_id}"
+            )
+    o = d.odrive
+    if o.heartbeat_period_s >= cfg.safety.heartbeat_timeout_s:
+        raise ConfigError(
+            src, "drives.odrive.heartbeat_period_s", "must be below safety.heartbeat_timeout_s"
+        )
+    if o.watchdog_timeout_s <= cfg.control.period_s:
+        raise ConfigError(src, "drives.odrive.watchdog_timeout_s", "must exceed one control period")
+    for k in o.watchdog_endpoints:
+        if k not in ("enable_watchdog", "watchdog_timeout"):
+            raise ConfigError(
+                src, f"drives.odrive.watchdog_endpoints.{k}",
+                "expected enable_watchdog and watchdog_timeout",
+            )
+    if o.watchdog_endpoints and len(o.watchdog_endpoints) != 2:
+        raise ConfigError(
+            src, "drives.odrive.watchdog_endpoints", "expected both enable_watchdog and watchdog_timeout"
+        )
+    for k, v in o.watchdog_endpoints.items():
+        if not 0 <= v <= 0xFFFF:
+            raise ConfigError(src, f"drives.odrive.watchdog_endpoints.{k}", f"expected 0..65535, got {v}")
+    ours = {name: can_id for name, can_id in cfg.can.ids.items()}
+    by_id = {v: k for k, v in ours.items()}
+    seen: dict[int, str] = {}
+    for what, can_id in _odrive.profile_frame_ids({n: a.node_id for n, a in d.axes.items()}).items():
+        if can_id in by_id:
+            raise ConfigError(
+                src,
+                "drives.axes",
+                f"{what} has CAN id 0x{can_id:03X}, which is can.ids.{by_id[can_id]}",
+            )
+        if can_id in seen:  # pragma: no cover - node ids are unique and 5 bits wide
+            raise ConfigError(src, "drives.axes", f"{what} and {seen[can_id]} share 0x{can_id:03X}")
+        seen[can_id] = what
 
 
 def _looks_numeric(text: str) -> bool:

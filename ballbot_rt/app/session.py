@@ -40,9 +40,11 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from ..config import HwConfig, config_to_dict
-from ..errors import EXIT_RECORDS_INCOMPLETE, UsageError
+from ..errors import EXIT_RECORDS_INCOMPLETE, FaultError, UsageError
 from ..protocol.bus import id_filters, open_bus
 from ..protocol.codec import Codec
+from ..protocol.profiles import adapter_for
+from ..protocol.profiles.odrive import UNREAD, watchdog_problems
 from ..runtime import rtsetup
 from ..runtime.clocks import MonotonicClock, SimTimeClock, SimTimeView, SimulatedClock
 from ..runtime.link import ControllerLink
@@ -341,7 +343,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
     else:
         interface = opts.interface
         channel = opts.channel
+    drive_profile = adapter_for(cfg)  # None: native (docs/DESIGN.md §9.1)
     wanted = codec.schedule.controller_rx_ids(codec, cfg.can.nodes)
+    if drive_profile is not None:
+        wanted = sorted(set(wanted) | set(drive_profile.rx_ids))
     iface_eff = interface or cfg.can.interface
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
     # The controller never needs its own frames back (with them, socketcan could not tell
@@ -366,7 +371,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
     run_dir: Path | None = None
     log_error: str | None = None
     tel = Telemetry(spec.capacity(cfg))
-    link = ControllerLink(bus, codec, cfg, own_messages=False)
+    link = ControllerLink(bus, codec, cfg, own_messages=False, profile=drive_profile)
     try:
         log_bus = open_bus(cfg.can, interface=interface, channel=channel)
         closers.append(log_bus)
@@ -386,6 +391,17 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 codec=codec,
                 **({"clock": sim_view.now_s} if sim_view is not None else {}),
             )
+        # The drive profile's non-cyclic bring-up, before anything exists on disk: a drive
+        # whose own watchdog is off is refused here (nothing armed, nothing written).
+        bring_poll = robot.poll if robot is not None else None
+        bring_up = link.bring_up(poll=bring_poll)
+        if drive_profile is not None:
+            problems = watchdog_problems(bring_up, cfg)
+            refused = [p for p in problems if not p.endswith(UNREAD)]
+            if refused:
+                raise FaultError("refusing to arm: " + "; ".join(refused))
+            for p in problems:
+                log.warning("%s", p)
         # From the moment the run dir exists a SIGINT/SIGTERM is the run's controlled stop
         # (held until the loop exists, then handed to it): never a half-made run dir.
         stop_pending: list[str] = []

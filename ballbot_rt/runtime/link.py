@@ -44,6 +44,7 @@ from ..config import HwConfig
 from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
+from ..protocol.profiles import DriveAdapter, adapter_for
 from ..protocol.schedule import CONTROLLER, COUNTER_MASK
 
 # The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y —
@@ -60,6 +61,7 @@ _K_DRIVE_Y = 3
 _K_HEARTBEAT = 4
 _K_ESTOP = 5
 _K_OWN = 6  # an id only the controller sends
+_K_PROFILE = 7  # a drive-profile frame (docs/DESIGN.md §9.1): handed to the adapter
 
 _TWO_PI = 2.0 * math.pi
 _DEG = math.pi / 180.0
@@ -74,6 +76,7 @@ class CycleFrames:
 
     __slots__ = (
         "crc_errors",
+        "describe_drive",
         "dphi_x",
         "dphi_y",
         "drive_state_x",
@@ -130,6 +133,8 @@ class CycleFrames:
         self.tx_errors = 0  # frames this cycle could not send (so far)
         self.tx_errors_last = 0  # … and in the whole previous cycle (SYNC, commands, …)
         self.unknown_frames = 0
+        # A drive profile's text for an axis's drive error (None: the native fault bits)
+        self.describe_drive: Any = None
 
     @property
     def all_fresh(self) -> bool:
@@ -146,7 +151,13 @@ class ControllerLink:
     """The controller node on one python-can bus handle."""
 
     def __init__(
-        self, bus: can.BusABC, codec: Codec, cfg: HwConfig, *, own_messages: bool | None = None
+        self,
+        bus: can.BusABC,
+        codec: Codec,
+        cfg: HwConfig,
+        *,
+        own_messages: bool | None = None,
+        profile: DriveAdapter | bool | None = True,
     ) -> None:
         self.bus = bus
         self.codec = codec
@@ -185,6 +196,13 @@ class ControllerLink:
         for name in sched.controller_sends:
             mc = codec[name]
             self._dispatch[mc.frame_id] = (_K_OWN, mc, self.node_id, 0)
+        # The drive profile (docs/DESIGN.md §9.1): below this class's interface. ``True``:
+        # the one cfg.drives.profile names (None for native, the E2E path above).
+        self.profile: DriveAdapter | None = (
+            adapter_for(cfg) if profile is True else (profile or None)
+        )
+        if self.profile is not None:
+            self._bind_profile(sched, nodes)
         status_signals = codec[sched.answers[_K_DRIVE_X]].signal_names
         self._fault_first = _HEADER_VALUES + status_signals.index(FAULT_SIGNALS[0])
 
@@ -201,6 +219,42 @@ class ControllerLink:
         self._hb_counter = 0
         self._estop_counter = 0
         self._t = 0.0  # mutate: equivalent — begin_cycle sets it before any frame is read
+        self._currents = [0.0, 0.0]  # per-axis currents handed to a profile (reused)
+
+    def _bind_profile(self, sched: Any, nodes: Any) -> None:
+        """Route the drives' frames to the profile adapter instead of the native E2E path."""
+        prof = self.profile
+        assert prof is not None
+        axes = [f"drive_{a.name}" for a in prof.axes]
+        answer_index = [sched.answer_nodes.index(n) for n in axes]
+        hb_index = [self.node_names.index(n) for n in axes]
+        for node in axes:  # the native drive status and heartbeat ids are not on this bus
+            for name in sched.node_messages(node):
+                self._dispatch.pop(self.codec[name].frame_id, None)
+        for fid, (sub, axis) in prof.rx_ids.items():
+            self._dispatch[fid] = (_K_PROFILE, None, sub, axis)
+        prof.bind(self.frames, answer_index, hb_index)
+        self.frames.describe_drive = prof.describe_error
+        self._profile_handle = prof.handle
+        self._profile_begin = prof.begin
+
+    def rx_ids(self) -> list[int]:
+        """Every CAN id this controller must receive (kernel filters on socketcan)."""
+        return sorted(self._dispatch)
+
+    def _put_msg(self, msg: can.Message) -> None:
+        """Send a profile's preallocated frame, counting a failure like :meth:`_put`."""
+        try:
+            self._send(msg)
+        except can.CanError:
+            self.frames.tx_errors += 1
+            self.tx_errors_total += 1
+
+    def bring_up(self, poll: Any = None, timeout_s: float = 0.5) -> dict[str, Any]:
+        """The profile's non-cyclic configuration before the loop ({} for native)."""
+        if self.profile is None:
+            return {}
+        return self.profile.bring_up(self._put_msg, self._recv, poll=poll, timeout_s=timeout_s)
 
     # --- per cycle ------------------------------------------------------------------------
 
@@ -226,13 +280,29 @@ class ControllerLink:
         f.unknown_frames = 0
         self.sync_counter = cycle & COUNTER_MASK  # schedule.cycle_counter, inlined
         self._t = t
+        if self.profile is not None:
+            self._profile_begin(t)
 
     def send_sync(self) -> None:
-        """Send SYNC with the current sync counter."""
+        """Send SYNC with the current sync counter (a profile: then its requests)."""
+        prof = self.profile
+        if prof is not None:
+            # Frames still queued from earlier cycles are handled first, as late
+            # (CANSimple frames carry no counter: freshness is the reception time).
+            self.drain()
+            self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
+            prof.on_sync(self._put_msg, self._t)
+            return
         self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
 
     def send_commands(self, current_x_a: float, current_y_a: float, enable: bool) -> None:
         """Send both drive current commands [A] and the enable bit, with the SYNC counter."""
+        prof = self.profile
+        if prof is not None:
+            self._currents[0] = current_x_a
+            self._currents[1] = current_y_a
+            prof.send_commands(self._put_msg, self._currents, enable)
+            return
         en = 1 if enable else 0
         c = self.sync_counter
         self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
@@ -247,6 +317,8 @@ class ControllerLink:
         """Send an E-stop frame with the ``reason`` code."""
         self._estop_counter = (self._estop_counter + 1) & COUNTER_MASK
         self._put(self._msg_estop, self._estop.encode(self._estop_counter, self.node_id, reason))
+        if self.profile is not None:  # the drives do not read the project's ESTOP
+            self.profile.safe_stop(self._put_msg)
 
     def _put(self, msg: can.Message, data: bytes) -> None:
         msg.data[:] = data
@@ -300,6 +372,9 @@ class ControllerLink:
             self.unknown_total += 1
             return
         kind, mc, expected, index = entry
+        if kind == _K_PROFILE:
+            self._profile_handle(expected, index, msg)
+            return
         try:
             values = mc.decode(msg.data)
         except Exception:  # wrong DLC: a frame we cannot read is a corrupt frame

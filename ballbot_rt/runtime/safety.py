@@ -217,9 +217,9 @@ class SafetyMonitor:
 
         # --- drives and nodes ----------------------------------------------------------
         if fresh[2] and (f.fault_bits_x or f.drive_state_x == DRIVE_STATE_FAULT):
-            return _drive_reason("drive_x", f.fault_bits_x)
+            return _drive_reason("drive_x", f.fault_bits_x, f.describe_drive, 0)
         if fresh[3] and (f.fault_bits_y or f.drive_state_y == DRIVE_STATE_FAULT):
-            return _drive_reason("drive_y", f.fault_bits_y)
+            return _drive_reason("drive_y", f.fault_bits_y, f.describe_drive, 1)
         hb = f.heartbeat_t
         node_state = f.node_state
         for j in range(len(hb)):
@@ -301,6 +301,8 @@ def _value_reason(name: str, a: float, b: float, limit: float, unit: str) -> Fau
     )
 
 
-def _drive_reason(axis: str, bits: int) -> Fault:
+def _drive_reason(axis: str, bits: int, describe: Any = None, index: int = 0) -> Fault:
+    if describe is not None:  # a drive profile names its own error (docs/DESIGN.md §9.1)
+        return Fault(FaultReason.DRIVE_FAULT, describe(index))
     names = fault_names(bits)
     return Fault(FaultReason.DRIVE_FAULT, f"{axis} reports {','.join(names) or 'DriveState=fault'}")

@@ -36,6 +36,12 @@ flood          every cycle ``count`` (8) junk frames of ``dlc`` (8) bytes on ``i
                above every protocol id)
 push           external torque ``torque`` N·m (30) on the body about ``axis`` (x) for
                ``duration`` s (0.1)
+axis_error     ODrive ``node`` (drive_x) raises ``error`` (an ``ODriveError`` name;
+               DC_BUS_UNDER_VOLTAGE) and disarms (IDLE), latched — ``drives.profile: odrive``
+disarm         ODrive ``node`` (drive_x) drops to IDLE without an error, latched
+heartbeat_loss ODrive ``node`` (drive_x) sends no heartbeat (its answers continue)
+deaf           ODrive ``node`` (drive_x) receives nothing: no answers, its watchdog expires
+watchdog_off   ODrive ``node`` (drive_x) has its watchdog disabled (read back by endpoint)
 =============  =========================================================================
 """
 
@@ -50,6 +56,7 @@ from ..config import FaultSpec, HwConfig
 from ..errors import BallbotError, ConfigError, UsageError
 from ..protocol import schedule as _schedule
 from ..protocol.constants import DriveFault
+from ..protocol.profiles.odrive import ODriveError
 
 if TYPE_CHECKING:
     from ..protocol.codec import Codec
@@ -81,6 +88,9 @@ DRIVE_FAULT_BITS: tuple[str, ...] = tuple(
     if f not in (DriveFault.WATCHDOG, DriveFault.ESTOP)
 )
 COMMAND_MESSAGES = _schedule.COMMAND_MESSAGES
+#: Fault kinds of the ODrive boards (sim/odrive.py); the latched ones act from T on.
+ODRIVE_KINDS: tuple[str, ...] = ("axis_error", "disarm", "heartbeat_loss", "deaf", "watchdog_off")
+ODRIVE_LATCHED: tuple[str, ...] = ("axis_error", "disarm", "watchdog_off")
 
 
 class _ArgError(Exception):
@@ -257,6 +267,32 @@ FAULT_KINDS: dict[str, _Kind] = {
             "count": (_int_range(1, 1000), 8),
             "dlc": (_int_range(0, 8), 8),
         },
+    ),
+    "axis_error": _Kind(
+        "ODrive axis error, disarmed (latched)",
+        {
+            "node": (_choice(*DRIVE_NODES), "drive_x"),
+            "error": (
+                _choice(*(e.name.lower() for e in ODriveError if e.name)),  # type: ignore[union-attr]
+                "dc_bus_under_voltage",
+            ),
+        },
+        latched=True,
+    ),
+    "disarm": _Kind(
+        "ODrive axis to IDLE without an error (latched)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x")},
+        latched=True,
+    ),
+    "heartbeat_loss": _Kind("ODrive sends no heartbeat", {"node": (_choice(*DRIVE_NODES), "drive_x")}),
+    "deaf": _Kind(
+        "ODrive receives nothing (its watchdog expires)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x")},
+    ),
+    "watchdog_off": _Kind(
+        "ODrive watchdog disabled in its configuration (latched)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x")},
+        latched=True,
     ),
     "push": _Kind(
         "external torque impulse on the body",

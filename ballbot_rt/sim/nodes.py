@@ -226,6 +226,18 @@ class SimulatedRobot:
         self._keep_last = any(f.kind == "stale" for f in self.faults)
         self._delayed: list[tuple[float, can.Message]] = []  # (due, frame): latency fault
         self._frozen: dict[str, tuple[float, ...]] = {}
+        # The drive profile (docs/DESIGN.md §9): native drives above, or ODrive boards
+        self.odrive = None
+        if cfg.drives.profile == "odrive":
+            from .odrive import KINDS, ODriveSim
+
+            for f in self.faults:
+                if f.nodes & set(_faults.DRIVE_NODES) and f.kind not in KINDS:
+                    raise f.error(f"fault kind {f.kind} is not modelled for ODrive drives")
+            self.odrive = ODriveSim(self, cfg)
+        elif any(f.kind in _faults.ODRIVE_KINDS for f in self.faults):
+            bad = next(f for f in self.faults if f.kind in _faults.ODRIVE_KINDS)
+            raise bad.error(f"fault kind {bad.kind} needs drives.profile: odrive")
 
     # --- public API ---------------------------------------------------------------------
 
@@ -278,6 +290,10 @@ class SimulatedRobot:
 
     def _handle(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
+        od = self.odrive
+        if od is not None and fid in od.ids and not msg.is_extended_id:
+            od.handle(msg)
+            return
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.stats["foreign"] += 1
         elif fid == self._sync_id:
@@ -314,7 +330,10 @@ class SimulatedRobot:
         t = self.plant.t_s
         if self._has_faults:
             self._update_faults(t)
-        self._check_drives(now)
+        if self.odrive is not None:
+            self.odrive.tick(now)
+        else:
+            self._check_drives(now)
         if self._delayed and self.lockstep:
             self._release_delayed(float(self.sync_count))
         self._answer(counter, t)
@@ -360,6 +379,9 @@ class SimulatedRobot:
         self.plant.set_current(axis, d.current_cmd_a if d.enabled else 0.0)
 
     def _on_estop(self, data: bytes | bytearray) -> None:
+        if self.odrive is not None:  # not CANSimple: an ODrive does not read it
+            self.stats["estop"] += 1
+            return
         try:
             crc_ok, _counter, _sender, _reason = self._m_estop.decode(data)
         except ProtocolError:
@@ -411,6 +433,8 @@ class SimulatedRobot:
                 self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID),
             )
             self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
+        if self.odrive is not None:  # the boards answer the controller's remote requests
+            return
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod
         for d in self.drives:
@@ -442,6 +466,8 @@ class SimulatedRobot:
         mc = self._m_hb["imu"]
         self._emit_hb("imu", mc, self.imu_hb_counter, self.imu_id, imu_state)
         self.imu_hb_counter += 1
+        if self.odrive is not None:  # the boards send their own heartbeats (tick)
+            return
         for d in self.drives:
             state = d.node_state if self.sync_count else NodeState.PRE_OPERATIONAL
             if d.state == DriveState.FAULT:
@@ -509,7 +535,10 @@ class SimulatedRobot:
         if self._t0_mono is not None:
             if self._has_faults:
                 self._update_faults(self.plant.t_s)
-            self._check_drives(now)
+            if self.odrive is not None:
+                self.odrive.tick(now)
+            else:
+                self._check_drives(now)
         if self._delayed:
             self._release_delayed(now)
         if now >= self._next_hb_s - _TIME_EPS_S:
@@ -531,6 +560,8 @@ class SimulatedRobot:
         for d in self.drives:
             if d.enabled:
                 due = min(due, d.last_valid_s + self._watchdog_s)
+        if self.odrive is not None:
+            due = min(due, self.odrive.next_timer())
         return due
 
     # --- fault injection (only while a fault is active) -----------------------------------
@@ -542,6 +573,10 @@ class SimulatedRobot:
         for i, f in enumerate(self.faults):
             if f.kind == "push":
                 continue
+            if f.kind in _faults.ODRIVE_LATCHED or (
+                f.kind == "drive_fault" and self.odrive is not None
+            ):
+                continue  # latched: applied by the ODrive boards (sim/odrive.py, tick)
             if f.kind == "drive_fault":
                 if t >= f.at_s and i not in self._fault_state:
                     self._fault_state[i] = True

@@ -157,7 +157,13 @@ def main() -> int:
     )
     ap.add_argument("--seconds", type=float, default=5.0, help="real-time run length per rate")
     ap.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO")
+    ap.add_argument(
+        "--bus-load", action="store_true", help="print only the bus-load tables (no timing runs)"
+    )
     args = ap.parse_args()
+    if args.bus_load:
+        print_odrive_bus_load()
+        return 0
     rt = None if args.no_rt else rtsetup.RtOptions(priority=50, lock_memory=False, gc_freeze=True)
     print(f"# bench_loop  (python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.2f})")  # fmt: skip
@@ -218,7 +224,28 @@ def main() -> int:
         f"{bl['load_percent_worst']:.1f} % worst case (1 kHz: "
         f"{2 * bl['load_percent']:.1f} % / {2 * bl['load_percent_worst']:.1f} %)"
     )
+    print_odrive_bus_load()
     return 0
+
+
+def print_odrive_bus_load() -> None:
+    """Bus load of the ODrive CANSimple profile (hw_config/odrive.yaml) at 500 Hz and 1 kHz."""
+    from ballbot_rt.protocol.profiles import odrive
+
+    cfg = load_config(REPO / "hw_config" / "odrive.yaml")
+    codec = Codec.from_config(cfg)
+    print("\n## bus load, ODrive CANSimple profile (hw_config/odrive.yaml)")
+    bl = odrive.bus_load(codec, cfg, 500.0)
+    for f in bl["frames"]:
+        print(f"   {f['name']:<30} {f['bits']:3d} bits ({f['bits_worst']} stuffed)")
+    for rate in (500.0, 1000.0):
+        bl = odrive.bus_load(codec, cfg, rate)
+        print(
+            f"   at {rate:g} Hz, {bl['bitrate'] / 1e6:g} Mbit/s: {bl['bits_per_cycle']} bits per "
+            f"cycle ({bl['bits_per_cycle_worst']} worst) + {bl['heartbeats_per_s']:.0f} "
+            f"heartbeats/s → {bl['load_percent']:.1f} % nominal, "
+            f"{bl['load_percent_worst']:.1f} % worst case"
+        )
 
 
 if __name__ == "__main__":

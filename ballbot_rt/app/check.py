@@ -23,6 +23,8 @@ from ..protocol.bus import open_bus
 from ..protocol.codec import Codec
 from ..protocol.constants import NodeState
 from ..protocol.e2e import ACCEPTED, E2EReceiver, E2EStatus
+from ..protocol.profiles import adapter_for
+from ..protocol.profiles import odrive as _odrive
 from ..protocol.schedule import CONTROLLER, counter_delta, cycle_counter
 
 
@@ -50,6 +52,15 @@ def check_bus(
     hb_count: dict[str, int] = {}
     unknown: dict[int, int] = {}
     sync_counter = -1
+    # A drive profile's boards (docs/DESIGN.md §9): their heartbeats by CAN id
+    prof = adapter_for(cfg)
+    od_hb: dict[int, int] = {}  # heartbeat id → axis index
+    od_hb_n: dict[int, int] = {}
+    od_last: dict[int, tuple[int, int]] = {}  # axis → (error, state)
+    if isinstance(prof, _odrive.ODriveAdapter):
+        for i, a in enumerate(prof.axes):
+            od_hb[_odrive.frame_id(a.node_id, _odrive.Cmd.HEARTBEAT)] = i
+    drives: dict[str, Any] = {}
     try:
         if sim:
             from ..sim.nodes import SimulatedRobot
@@ -82,6 +93,12 @@ def check_bus(
             wait_ns = min(end, next_sync) - now if send_sync else end - now
             msg = bus.recv(max(0.0, wait_ns * 1e-9))
             if msg is None:
+                continue
+            if msg.arbitration_id in od_hb and len(msg.data) == 8 and not msg.is_remote_frame:
+                i = od_hb[msg.arbitration_id]
+                err, state, _p, _d = prof.codec.decode("Heartbeat", msg.data)  # type: ignore[union-attr]
+                od_hb_n[i] = od_hb_n.get(i, 0) + 1
+                od_last[i] = (err, state)
                 continue
             mc = codec.by_id.get(msg.arbitration_id)
             if mc is None or msg.is_extended_id:
@@ -126,6 +143,8 @@ def check_bus(
             if mc.name == sched.heartbeats.get(node):
                 hb_state[node] = values[3]
                 hb_count[node] = hb_count.get(node, 0) + 1
+        if isinstance(prof, _odrive.ODriveAdapter):
+            drives = _odrive_report(prof, cfg, bus, od_hb_n, od_last, duration_s)
     finally:
         stop.set()
         for t in threads:
@@ -135,6 +154,9 @@ def check_bus(
                 b.shutdown()
     elapsed = max(duration_s, 1e-9)
     nodes = {}
+    for name, d in drives.items():  # the drive nodes are the profile's boards
+        hb_count[name] = d["heartbeats"]
+        hb_state[name] = int(NodeState.FAULT if d["error"] else NodeState.OPERATIONAL)
     for name, node_id in cfg.can.nodes.items():
         n_hb = hb_count.get(name, 0)
         frames = sum(s["senders"].get(name, 0) for s in per_msg.values())
@@ -157,7 +179,11 @@ def check_bus(
     others = [n for n in nodes if n != CONTROLLER]
     ok = all(nodes[n]["present"] for n in others) and e2e_errors == 0
     faulted = [n for n in others if nodes[n]["state"] == "FAULT"]
+    refused = [f"{n}: {p}" for n, d in drives.items() for p in d["problems"]]
     return {
+        "profile": cfg.drives.profile,
+        "drives": drives,
+        "arming_refused": refused,
         "interface": interface or cfg.can.interface,
         "channel": channel or cfg.can.channel,
         "duration_s": duration_s,
@@ -167,8 +193,58 @@ def check_bus(
         "unknown_ids": {f"0x{k:03X}": v for k, v in sorted(unknown.items())},
         "e2e_errors": e2e_errors,
         "nodes_in_fault": faulted,
-        "ok": ok and not faulted,
+        "ok": ok and not faulted and not refused,
     }
+
+
+def _odrive_report(
+    prof: _odrive.ODriveAdapter,
+    cfg: HwConfig,
+    bus: Any,
+    hb_n: dict[int, int],
+    last: dict[int, tuple[int, int]],
+    duration_s: float,
+) -> dict[str, Any]:
+    """Each ODrive axis: state and errors (heartbeat, Get_Error) and its watchdog settings
+    (endpoint reads); ``problems`` lists what refuses arming (docs/DESIGN.md §9.2)."""
+
+    def send(m: Any) -> None:
+        bus.send(m)
+
+    out: dict[str, Any] = {}
+    report = prof.bring_up_read_only(send, bus.recv)
+    for i, a in enumerate(prof.axes):
+        name = f"drive_{a.name}"
+        err, state = last.get(i, (0, -1))
+        data = prof.request(send, bus.recv, i, _odrive.Cmd.GET_ERROR, timeout_s=0.2)
+        active = disarm = None
+        if data is not None and len(data) == 8:
+            active, disarm = prof.codec.decode("Get_Error", data)
+        wd = report[name]
+        entry = {
+            "profile": "odrive",
+            "firmware": cfg.drives.odrive.firmware,
+            "node_id": a.node_id,
+            "heartbeats": hb_n.get(i, 0),
+            "heartbeat_hz": hb_n.get(i, 0) / max(duration_s, 1e-9),
+            "state": _odrive.AxisState(state).name
+            if state in _odrive.AxisState._value2member_map_
+            else (None if state < 0 else state),
+            "error": err,
+            "error_names": _odrive.error_names(err),
+            "active_errors": active,
+            "disarm_reason": disarm,
+            "watchdog_enabled": wd["watchdog_enabled"],
+            "watchdog_timeout_s": wd["watchdog_timeout_s"],
+        }
+        problems = [p.split(": ", 1)[1] for p in _odrive.watchdog_problems({name: wd}, cfg)]
+        if not entry["heartbeats"]:
+            problems.append("no heartbeat")
+        if err:
+            problems.append(f"axis error {entry['error_names']}")
+        entry["problems"] = problems
+        out[name] = entry
+    return out
 
 
 def format_check(r: dict[str, Any]) -> str:
@@ -193,6 +269,21 @@ def format_check(r: dict[str, Any]) -> str:
         lines.append(
             "  unknown ids: " + ", ".join(f"{k} ×{v}" for k, v in r["unknown_ids"].items())
         )
+    if r.get("drives"):
+        lines.append(
+            f"  {'drive':<9} {'profile':<7} {'node':>4}  {'state':<20} {'errors':<24} watchdog"
+        )
+        for name, d in r["drives"].items():
+            wd = d["watchdog_enabled"]
+            wd_text = (
+                "not read back"
+                if wd is None or d["watchdog_timeout_s"] is None
+                else (f"on, {d['watchdog_timeout_s']:g} s" if wd == 1 else "OFF")
+            )
+            lines.append(
+                f"  {name:<9} {d['profile']:<7} {d['node_id']:>4}  {str(d['state'] or '—'):<20} "
+                f"{d['error_names']:<24} {wd_text}"
+            )
     verdict = "OK" if r["ok"] else "NOT OK"
     why = []
     missing = [n for n, v in r["nodes"].items() if n != CONTROLLER and not v["present"]]
@@ -202,5 +293,7 @@ def format_check(r: dict[str, Any]) -> str:
         why.append(f"{r['e2e_errors']} E2E errors")
     if r["nodes_in_fault"]:
         why.append("in fault: " + ", ".join(r["nodes_in_fault"]))
+    if r.get("arming_refused"):
+        why.append("arming refused: " + "; ".join(r["arming_refused"]))
     lines.append(f"  {verdict}" + (f" ({'; '.join(why)})" if why else ""))
     return "\n".join(lines)

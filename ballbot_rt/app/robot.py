@@ -71,6 +71,10 @@ def check_bus_load(cfg: HwConfig) -> None:
     load = worst_case_bus_load(
         cycle, cfg.control.rate_hz, c.bitrate, len(c.nodes), c.heartbeat_period_s, heartbeat_dlc
     )
+    if cfg.drives.profile == "odrive":  # the drives' frames are CANSimple (docs/DESIGN.md §9.2)
+        from ..protocol.profiles import odrive
+
+        load = odrive.bus_load(Codec.from_config(cfg), cfg)["load_percent_worst"] / 100.0
     if not load <= MAX_WORST_CASE_LOAD:
         raise ConfigError(
             cfg.source,

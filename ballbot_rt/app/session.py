@@ -244,7 +244,12 @@ def make_run_dir(log_dir: Path | str, name: str) -> Path:
 
 
 def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
-    """Bus load of this robot's cycle schedule at its rate and bitrate (protocol/schedule)."""
+    """Bus load of this robot's cycle schedule at its rate and bitrate (protocol/schedule;
+    a drive profile's own frames: protocol/profiles)."""
+    if cfg.drives.profile == "odrive":
+        from ..protocol.profiles import odrive
+
+        return odrive.bus_load(codec, cfg)
     return codec.schedule.bus_load(
         codec, cfg.control.rate_hz, cfg.can.bitrate, len(cfg.can.nodes), cfg.can.heartbeat_period_s
     )

@@ -535,10 +535,10 @@ class SimulatedRobot:
         if self._t0_mono is not None:
             if self._has_faults:
                 self._update_faults(self.plant.t_s)
-            if self.odrive is not None:
-                self.odrive.tick(now)
-            else:
+            if self.odrive is None:
                 self._check_drives(now)
+        if self.odrive is not None:  # a board heartbeats from power-on, SYNC or not
+            self.odrive.tick(now)
         if self._delayed:
             self._release_delayed(now)
         if now >= self._next_hb_s - _TIME_EPS_S:

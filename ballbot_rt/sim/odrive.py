@@ -104,6 +104,11 @@ class ODriveSim:
         self._hb_n = 0
         self._st_enc = self.codec["Get_Encoder_Estimates"].st
         self._st_hb = self.codec["Heartbeat"].st
+        for f in robot.faults:  # a configuration from power-on: readable before any SYNC
+            if f.kind == "watchdog_off" and f.at_s <= 0.0:
+                for b in self.boards:
+                    if b.name in f.nodes:
+                        b.watchdog_enabled = False
         self.stats = {"rtr": 0, "torque": 0, "state": 0, "estop": 0, "ignored": 0}
 
     # --- time ---------------------------------------------------------------------------

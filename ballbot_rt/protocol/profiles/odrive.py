@@ -136,6 +136,7 @@ class ODriveError(enum.IntFlag):
     INVERTER_OVER_TEMP = 0x00004000
     VELOCITY_LIMIT_VIOLATION = 0x00008000
     POSITION_LIMIT_VIOLATION = 0x00010000
+    REQUESTED_CURRENT_TOO_HIGH = 0x00020000
     WATCHDOG_TIMER_EXPIRED = 0x01000000
     ESTOP_REQUESTED = 0x02000000
     SPINOUT_DETECTED = 0x04000000
@@ -583,6 +584,17 @@ class ODriveAdapter(DriveAdapter):
                 (Cmd.SET_AXIS_STATE, c.encode("Set_Axis_State", _IDLE)),
             ):
                 send(can.Message(arbitration_id=frame_id(n, cmd), is_extended_id=False, data=data))
+        return self.bring_up_read_only(send, recv, poll=poll, timeout_s=timeout_s)
+
+    def bring_up_read_only(
+        self,
+        send: SendFn,
+        recv: Callable[[float], can.Message | None],
+        *,
+        poll: Callable[[], object] | None = None,
+        timeout_s: float = 0.5,
+    ) -> dict[str, Any]:
+        """The watchdog settings of every axis, read back (changes nothing: ``check``)."""
         report: dict[str, Any] = {}
         wd = self.watchdog
         for i, a in enumerate(self.axes):
@@ -596,6 +608,28 @@ class ODriveAdapter(DriveAdapter):
                     entry["watchdog_timeout_s"] = struct.unpack("<f", struct.pack("<I", to))[0]
             report[f"drive_{a.name}"] = entry
         return report
+
+    def request(
+        self,
+        send: SendFn,
+        recv: Callable[[float], can.Message | None],
+        axis: int,
+        cmd: Cmd,
+        *,
+        timeout_s: float = 0.5,
+    ) -> bytes | None:
+        """Ask an axis for ``cmd`` by a remote frame (e.g. Get_Error); its data or None."""
+        fid = frame_id(self.axes[axis].node_id, cmd)
+        dlc = self.codec[CMD_MESSAGES[cmd]].dlc
+        send(can.Message(arbitration_id=fid, is_extended_id=False, is_remote_frame=True, dlc=dlc))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return None
+            msg = recv(remaining)
+            if msg is not None and msg.arbitration_id == fid and not msg.is_remote_frame:
+                return bytes(msg.data)
 
     def read_endpoint(
         self,
@@ -682,3 +716,60 @@ def watchdog_problems(report: Mapping[str, Any], cfg: Any) -> list[str]:
         elif not (0.0 < to <= limit_s):
             out.append(f"{name}: watchdog_timeout = {to:g} s, expected 0 < t ≤ {limit_s:g} s")
     return out
+
+
+def bus_load(codec: Any, cfg: Any, rate_hz: float | None = None) -> dict[str, Any]:
+    """Bus load of the ODrive profile's cycle (docs/DESIGN.md §4.5 formula, §9.2 frames).
+
+    Per cycle: the project's SYNC and IMU answers, per axis a remote request (no data
+    field), its 8-byte encoder answer and the 8-byte torque command; per second: the
+    controller's and the IMU's heartbeats and every board's 8-byte heartbeat.
+    """
+    from ..busload import frame_bits
+
+    sched = codec.schedule
+    rate = cfg.control.rate_hz if rate_hz is None else rate_hz
+    bitrate = cfg.can.bitrate
+    axes = axes_from_config(cfg)
+    frames: list[dict[str, Any]] = []
+
+    def add(name: str, dlc_wire: int, dlc: int) -> None:
+        frames.append(
+            {
+                "name": name,
+                "dlc": dlc,
+                "bits": frame_bits(dlc_wire, stuffed=False),
+                "bits_worst": frame_bits(dlc_wire),
+            }
+        )
+
+    add(sched.sync, codec[sched.sync].dlc, codec[sched.sync].dlc)
+    for name, node in zip(sched.answers, sched.answer_nodes, strict=True):
+        if not node.startswith("drive_"):
+            add(name, codec[name].dlc, codec[name].dlc)
+    for a in axes:
+        add(f"Get_Encoder_Estimates RTR {a.name}", 0, 8)  # a remote frame has no data field
+        add(f"Get_Encoder_Estimates {a.name}", 8, 8)
+        add(f"Set_Input_Torque {a.name}", 8, 8)
+    nom = sum(f["bits"] for f in frames)
+    worst = sum(f["bits_worst"] for f in frames)
+    own_nodes = [n for n in cfg.can.nodes if not n.startswith("drive_")]
+    hb_dlc = codec[sched.heartbeats["controller"]].dlc
+    own_hb_s = len(own_nodes) / cfg.can.heartbeat_period_s
+    od_hb_s = len(axes) / cfg.drives.odrive.heartbeat_period_s
+    hb_nom = own_hb_s * frame_bits(hb_dlc, stuffed=False) + od_hb_s * frame_bits(8, stuffed=False)
+    hb_worst = own_hb_s * frame_bits(hb_dlc) + od_hb_s * frame_bits(8)
+    return {
+        "profile": "odrive",
+        "rate_hz": rate,
+        "bitrate": bitrate,
+        "frames_per_cycle": len(frames),
+        "bits_per_cycle": nom,
+        "bits_per_cycle_worst": worst,
+        "cycle_time_us": nom / bitrate * 1e6,
+        "cycle_time_us_worst": worst / bitrate * 1e6,
+        "heartbeats_per_s": own_hb_s + od_hb_s,
+        "load_percent": 100.0 * (nom * rate + hb_nom) / bitrate,
+        "load_percent_worst": 100.0 * (worst * rate + hb_worst) / bitrate,
+        "frames": frames,
+    }

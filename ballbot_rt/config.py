@@ -515,7 +515,9 @@ def _check_drives(cfg: HwConfig) -> None:
         return
     for name in d.axes:
         if name not in DRIVE_AXES:
-            raise ConfigError(src, f"drives.axes.{name}", f"expected one of {', '.join(DRIVE_AXES)}")
+            raise ConfigError(
+                src, f"drives.axes.{name}", f"expected one of {', '.join(DRIVE_AXES)}"
+            )
     for name in ("x", "y"):
         if name not in d.axes:
             raise ConfigError(src, f"drives.axes.{name}", f"missing axis (profile {d.profile})")
@@ -538,13 +540,6 @@ def _check_drives(cfg: HwConfig) -> None:
         raise ConfigError(src, "drives.axes", "node ids must be unique")
     if d.profile != "odrive":
         return
-    from .protocol.profiles import odrive as _odrive  # the id arithmetic lives there
-
-    for name, ax in d.axes.items():
-        if ax.node_id > _odrive.MAX_NODE_ID:
-            raise ConfigError(
-                src, f"drives.axes.{name}.node_id", f"ODrive node ids are 0..63, got {ax.node_id}"
-            )
     o = d.odrive
     if o.heartbeat_period_s >= cfg.safety.heartbeat_timeout_s:
         raise ConfigError(
@@ -555,29 +550,22 @@ def _check_drives(cfg: HwConfig) -> None:
     for k in o.watchdog_endpoints:
         if k not in ("enable_watchdog", "watchdog_timeout"):
             raise ConfigError(
-                src, f"drives.odrive.watchdog_endpoints.{k}",
+                src,
+                f"drives.odrive.watchdog_endpoints.{k}",
                 "expected enable_watchdog and watchdog_timeout",
             )
     if o.watchdog_endpoints and len(o.watchdog_endpoints) != 2:
         raise ConfigError(
-            src, "drives.odrive.watchdog_endpoints", "expected both enable_watchdog and watchdog_timeout"
+            src,
+            "drives.odrive.watchdog_endpoints",
+            "expected both enable_watchdog and watchdog_timeout",
         )
     for k, v in o.watchdog_endpoints.items():
         if not 0 <= v <= 0xFFFF:
-            raise ConfigError(src, f"drives.odrive.watchdog_endpoints.{k}", f"expected 0..65535, got {v}")
-    ours = {name: can_id for name, can_id in cfg.can.ids.items()}
-    by_id = {v: k for k, v in ours.items()}
-    seen: dict[int, str] = {}
-    for what, can_id in _odrive.profile_frame_ids({n: a.node_id for n, a in d.axes.items()}).items():
-        if can_id in by_id:
             raise ConfigError(
-                src,
-                "drives.axes",
-                f"{what} has CAN id 0x{can_id:03X}, which is can.ids.{by_id[can_id]}",
+                src, f"drives.odrive.watchdog_endpoints.{k}", f"expected 0..65535, got {v}"
             )
-        if can_id in seen:  # pragma: no cover - node ids are unique and 5 bits wide
-            raise ConfigError(src, "drives.axes", f"{what} and {seen[can_id]} share 0x{can_id:03X}")
-        seen[can_id] = what
+    # node-id range and CAN-id collisions: app.robot.check_drive_ids (protocol facts)
 
 
 def _looks_numeric(text: str) -> bool:

@@ -281,7 +281,7 @@ def format_check(r: dict[str, Any]) -> str:
                 else (f"on, {d['watchdog_timeout_s']:g} s" if wd == 1 else "OFF")
             )
             lines.append(
-                f"  {name:<9} {d['profile']:<7} {d['node_id']:>4}  {str(d['state'] or '—'):<20} "
+                f"  {name:<9} {d['profile']:<7} {d['node_id']:>4}  {d['state'] or '—'!s:<20} "
                 f"{d['error_names']:<24} {wd_text}"
             )
     verdict = "OK" if r["ok"] else "NOT OK"

@@ -23,18 +23,45 @@ from ..errors import BallbotError, ConfigError
 from ..protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
 from ..protocol.codec import Codec
 
-__all__ = ["check_bus_load", "check_closed_loop", "load_robot_config"]
+__all__ = ["check_bus_load", "check_closed_loop", "check_drive_ids", "load_robot_config"]
 
 
 def load_robot_config(path: str | Path | None = None) -> HwConfig:
     """Load a hardware YAML and check it against its DBC and its control laws."""
     cfg = load_config(path)
+    check_drive_ids(cfg)
     check_bus_load(cfg)
     check_closed_loop(cfg)
     return cfg
 
 
 _DLC_CACHE: dict[tuple[Any, ...], tuple[tuple[int, ...], int]] = {}
+
+
+def check_drive_ids(cfg: HwConfig) -> None:
+    """A drive profile's CAN ids must miss every id of can.ids (docs/DESIGN.md §9.1): a
+    collision is refused naming both frames."""
+    if cfg.drives.profile != "odrive":
+        return
+    from ..protocol.profiles import odrive
+
+    src = cfg.source
+    for name, ax in cfg.drives.axes.items():
+        if ax.node_id > odrive.MAX_NODE_ID:
+            raise ConfigError(
+                src,
+                f"drives.axes.{name}.node_id",
+                f"ODrive node ids are 0..{odrive.MAX_NODE_ID}, got {ax.node_id}",
+            )
+    by_id = {v: k for k, v in cfg.can.ids.items()}
+    nodes = {n: a.node_id for n, a in cfg.drives.axes.items()}
+    for what, can_id in odrive.profile_frame_ids(nodes).items():
+        if can_id in by_id:
+            raise ConfigError(
+                src,
+                "drives.axes",
+                f"{what} has CAN id 0x{can_id:03X}, the id of can.ids.{by_id[can_id]}",
+            )
 
 
 def check_bus_load(cfg: HwConfig) -> None:

@@ -284,7 +284,9 @@ FAULT_KINDS: dict[str, _Kind] = {
         {"node": (_choice(*DRIVE_NODES), "drive_x")},
         latched=True,
     ),
-    "heartbeat_loss": _Kind("ODrive sends no heartbeat", {"node": (_choice(*DRIVE_NODES), "drive_x")}),
+    "heartbeat_loss": _Kind(
+        "ODrive sends no heartbeat", {"node": (_choice(*DRIVE_NODES), "drive_x")}
+    ),
     "deaf": _Kind(
         "ODrive receives nothing (its watchdog expires)",
         {"node": (_choice(*DRIVE_NODES), "drive_x")},

@@ -43,7 +43,17 @@ DRIVE_FAULT_ERRORS = {
     "undervoltage": od.ODriveError.DC_BUS_UNDER_VOLTAGE,
 }
 #: fault kinds the ODrive boards model
-KINDS = ("silent", "drop", "axis_error", "disarm", "heartbeat_loss", "deaf", "watchdog_off", "drive_fault", "push")
+KINDS = (
+    "silent",
+    "drop",
+    "axis_error",
+    "disarm",
+    "heartbeat_loss",
+    "deaf",
+    "watchdog_off",
+    "drive_fault",
+    "push",
+)
 
 
 class ODriveBoard:
@@ -94,9 +104,7 @@ class ODriveSim:
             ODriveBoard(i, f"drive_{s.name}", s, o.watchdog_timeout_s) for i, s in enumerate(specs)
         )
         self.by_node = {b.node_id: b for b in self.boards}
-        self.ids = {
-            od.frame_id(b.node_id, cmd): (b, cmd) for b in self.boards for cmd in od.Cmd
-        }
+        self.ids = {od.frame_id(b.node_id, cmd): (b, cmd) for b in self.boards for cmd in od.Cmd}
         self.hb_period_s = o.heartbeat_period_s
         self.endpoints = dict(o.watchdog_endpoints)
         self._cpr = cfg.drive.encoder_counts_per_rev
@@ -196,7 +204,9 @@ class ODriveSim:
             self.stats["rtr"] += 1
             self._send_encoder(b)
         elif cmd == od.Cmd.GET_ERROR:
-            self._send(b, od.Cmd.GET_ERROR, self.codec.encode("Get_Error", b.error, b.disarm_reason))
+            self._send(
+                b, od.Cmd.GET_ERROR, self.codec.encode("Get_Error", b.error, b.disarm_reason)
+            )
         elif len(msg.data) != self.codec[od.CMD_MESSAGES[cmd]].dlc:
             self.stats["ignored"] += 1
         elif cmd == od.Cmd.SET_INPUT_TORQUE:
@@ -265,4 +275,6 @@ class ODriveSim:
                 rate = f.args["rate"]
                 if rate >= 1.0 or r._fault_rng[id(f)].random() < rate:
                     return
-        r._transmit(can.Message(arbitration_id=od.frame_id(b.node_id, cmd), is_extended_id=False, data=data))
+        r._transmit(
+            can.Message(arbitration_id=od.frame_id(b.node_id, cmd), is_extended_id=False, data=data)
+        )

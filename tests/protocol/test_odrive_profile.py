@@ -7,11 +7,11 @@ import math
 import struct
 
 import cantools
+import odrive.enums as vendor
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import odrive.enums as vendor
 from ballbot_rt.protocol.profiles import odrive as od
 
 DB = cantools.database.load_file(str(od.DEFAULT_DBC))
@@ -65,13 +65,20 @@ _U32 = st.integers(0, 2**32 - 1)
 
 @settings(max_examples=100, deadline=None)
 @given(pos=_F32, vel=_F32, torque=_F32, err=_U32, state=st.integers(0, 255), flag=st.integers(0, 1))
-def test_codec_equals_cantools(pos: float, vel: float, torque: float, err: int, state: int, flag: int) -> None:
+def test_codec_equals_cantools(
+    pos: float, vel: float, torque: float, err: int, state: int, flag: int
+) -> None:
     """The precompiled structs encode and decode exactly what cantools does with the DBC."""
     c = CODEC
     cases = {
         "Get_Encoder_Estimates": {"Pos_Estimate": pos, "Vel_Estimate": vel},
         "Set_Input_Torque": {"Input_Torque": torque},
-        "Heartbeat": {"Axis_Error": err, "Axis_State": state, "Procedure_Result": 0, "Trajectory_Done_Flag": flag},
+        "Heartbeat": {
+            "Axis_Error": err,
+            "Axis_State": state,
+            "Procedure_Result": 0,
+            "Trajectory_Done_Flag": flag,
+        },
         "Get_Error": {"Active_Errors": err, "Disarm_Reason": err ^ 0xFFFF},
         "Set_Axis_State": {"Axis_Requested_State": state},
         "TxSdo": {"Reserved0": 0, "Endpoint_ID": state * 7, "Reserved1": 0, "Value": err},
@@ -99,8 +106,14 @@ def test_torque_is_validated_and_clamped_before_the_wire() -> None:
     axes = (od.AxisSpec("x", 16, 0.125, 20.0, 1), od.AxisSpec("y", 17, 0.125, 20.0, -1))
     a = od.ODriveAdapter(axes, 20.0, codec=CODEC, arm_grace_s=0.1)
     sent: list = []
-    a.send_commands(lambda m: sent.append((m.arbitration_id, bytes(m.data))), [float("nan"), 1e9], True)
-    torques = {fid: struct.unpack("<f", d[:4])[0] for fid, d in sent if fid & 0x1F == od.Cmd.SET_INPUT_TORQUE}
+    a.send_commands(
+        lambda m: sent.append((m.arbitration_id, bytes(m.data))), [float("nan"), 1e9], True
+    )
+    torques = {
+        fid: struct.unpack("<f", d[:4])[0]
+        for fid, d in sent
+        if fid & 0x1F == od.Cmd.SET_INPUT_TORQUE
+    }
     assert torques == {0x20E: 0.0, 0x22E: pytest.approx(-20.0 * 0.125)}
     states = [d for fid, d in sent if fid & 0x1F == od.Cmd.SET_AXIS_STATE]
     assert [struct.unpack("<I", d[:4])[0] for d in states] == [8, 8]  # the enable edge arms

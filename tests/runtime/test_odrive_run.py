@@ -78,7 +78,17 @@ def test_1m_diag_on_odrive_boards(odcfg: HwConfig, tmp_path: Path) -> None:
     # can.log: the project's IMU/SYNC/heartbeat/ESTOP ids, everything else CANSimple of
     # the two configured boards, decodable with odrive.dbc.
     ids = odcfg.can.ids
-    own = {ids[n] for n in ("SYNC", "ESTOP", "IMU_ANGLES", "IMU_RATES", "HEARTBEAT_CONTROLLER", "HEARTBEAT_IMU")}
+    own = {
+        ids[n]
+        for n in (
+            "SYNC",
+            "ESTOP",
+            "IMU_ANGLES",
+            "IMU_RATES",
+            "HEARTBEAT_CONTROLLER",
+            "HEARTBEAT_IMU",
+        )
+    }
     names: dict[str, int] = {}
     for msg in _frames(res.run_dir):
         fid = msg.arbitration_id
@@ -121,7 +131,9 @@ CASES = [
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize(("fault", "reason", "text"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+@pytest.mark.parametrize(
+    ("fault", "reason", "text"), [c[1:] for c in CASES], ids=[c[0] for c in CASES]
+)
 def test_odrive_fault_stops_both_boards_in_the_detecting_cycle(
     odcfg: HwConfig, tmp_path: Path, fault: str, reason: str, text: str
 ) -> None:
@@ -151,9 +163,13 @@ def test_odrive_fault_stops_both_boards_in_the_detecting_cycle(
                 assert sg["Axis_Requested_State"] != int(od.AxisState.CLOSED_LOOP_CONTROL)
 
 
-def test_a_board_with_its_watchdog_off_is_refused_before_arming(odcfg: HwConfig, tmp_path: Path) -> None:
+def test_a_board_with_its_watchdog_off_is_refused_before_arming(
+    odcfg: HwConfig, tmp_path: Path
+) -> None:
     cfg = tweak(odcfg, sim={"faults": [_spec("watchdog_off", node="drive_y")]})
-    with pytest.raises(FaultError, match=r"refusing to arm: drive_y: the drive's own watchdog is off"):
+    with pytest.raises(
+        FaultError, match=r"refusing to arm: drive_y: the drive's own watchdog is off"
+    ):
         session(cfg, tmp_path, balance_duration_s=1.0)
     assert not list(tmp_path.iterdir())  # nothing written, nothing armed
     r = check_bus(cfg, duration_s=0.3, sim=True)
@@ -190,7 +206,9 @@ def test_the_boards_watchdog_expires_when_the_controller_goes_silent(odcfg: HwCo
         c = od.ODriveCodec()
 
         def to_x(cmd: od.Cmd, data: bytes) -> None:
-            ctl.send(can.Message(arbitration_id=od.frame_id(16, cmd), is_extended_id=False, data=data))
+            ctl.send(
+                can.Message(arbitration_id=od.frame_id(16, cmd), is_extended_id=False, data=data)
+            )
 
         to_x(od.Cmd.SET_CONTROLLER_MODE, c.encode("Set_Controller_Mode", 1, 1))
         to_x(od.Cmd.SET_AXIS_STATE, c.encode("Set_Axis_State", 8))
@@ -221,6 +239,14 @@ def test_torque_and_encoder_scaling_round_trip(odcfg: HwConfig) -> None:
     """1 A of the controller's current is Kt N·m at the motor; one motor turn is 2π/gear rad."""
     a = od.adapter_from_config(odcfg)
     sent: list[can.Message] = []
-    a.send_commands(lambda m: sent.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data))), [2.0, -1.0], True)
-    tq = [struct.unpack("<f", bytes(m.data)[:4])[0] for m in sent if m.arbitration_id & 0x1F == od.Cmd.SET_INPUT_TORQUE]
+    a.send_commands(
+        lambda m: sent.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data))),
+        [2.0, -1.0],
+        True,
+    )
+    tq = [
+        struct.unpack("<f", bytes(m.data)[:4])[0]
+        for m in sent
+        if m.arbitration_id & 0x1F == od.Cmd.SET_INPUT_TORQUE
+    ]
     assert tq == [pytest.approx(0.25), pytest.approx(-0.125)]

@@ -120,7 +120,7 @@ class DriveAdapter(abc.ABC):
     def describe_error(self, axis: int) -> str:
         """A one-line text of the axis's drive error for the FAULT reason."""
 
-    def begin(self, t_s: float) -> None:
+    def begin(self, t_s: float) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Start of the cycle at ``t_s`` [s], before its SYNC (default: nothing)."""
 
     def bring_up(

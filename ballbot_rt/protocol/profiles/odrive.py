@@ -250,7 +250,9 @@ class ODriveCodec:
             st = struct.Struct(fmt)
             if st.size != m.length:
                 raise ConfigError(path, m.name, f"layout is {st.size} bytes, DLC {m.length}")
-            self._by_name[m.name] = _Msg(m.name, m.frame_id, m.length, tuple(names), st, tuple(masks))
+            self._by_name[m.name] = _Msg(
+                m.name, m.frame_id, m.length, tuple(names), st, tuple(masks)
+            )
         for cmd, name in CMD_MESSAGES.items():
             if name not in self._by_name or self._by_name[name].cmd != int(cmd):
                 raise ConfigError(path, name, f"expected message {name} with cmd id 0x{cmd:03X}")
@@ -351,6 +353,7 @@ class ODriveAdapter(DriveAdapter):
         self._st_enc = c["Get_Encoder_Estimates"].st
         self._st_err = c["Get_Error"].st
         self._st_sdo = c["TxSdo"].st
+
         # Preallocated frames per axis (data overwritten in place; python-can copies on send)
         def msg(node: int, cmd: Cmd, *, rtr: bool = False) -> can.Message:
             dlc = c[CMD_MESSAGES[cmd]].dlc
@@ -454,7 +457,9 @@ class ODriveAdapter(DriveAdapter):
                 return
             pos_rev, vel_revps = self._st_enc.unpack(data)
             idx = self._answer[axis]
-            if not self._accepting or f.fresh[idx]:  # a second answer in one cycle: not ours to trust
+            if (
+                not self._accepting or f.fresh[idx]
+            ):  # a second answer in one cycle: not ours to trust
                 f.stale[idx] = True
                 f.frames_late += 1
                 return
@@ -522,7 +527,7 @@ class ODriveAdapter(DriveAdapter):
         for i, m in enumerate(self._m_torque):
             cur = currents_a[i] if enable else 0.0
             # Validated before it reaches a motor: NaN → 0, clamped to the drive limit.
-            if not (cur == cur) or not enable:
+            if cur != cur or not enable:  # NaN
                 cur = 0.0
             elif cur > lim:
                 cur = lim
@@ -598,10 +603,18 @@ class ODriveAdapter(DriveAdapter):
         report: dict[str, Any] = {}
         wd = self.watchdog
         for i, a in enumerate(self.axes):
-            entry: dict[str, Any] = {"node_id": a.node_id, "watchdog_enabled": None, "watchdog_timeout_s": None}
+            entry: dict[str, Any] = {
+                "node_id": a.node_id,
+                "watchdog_enabled": None,
+                "watchdog_timeout_s": None,
+            }
             if wd is not None:
-                en = self.read_endpoint(send, recv, i, wd.enable_watchdog, poll=poll, timeout_s=timeout_s)
-                to = self.read_endpoint(send, recv, i, wd.watchdog_timeout, poll=poll, timeout_s=timeout_s)
+                en = self.read_endpoint(
+                    send, recv, i, wd.enable_watchdog, poll=poll, timeout_s=timeout_s
+                )
+                to = self.read_endpoint(
+                    send, recv, i, wd.watchdog_timeout, poll=poll, timeout_s=timeout_s
+                )
                 if en is not None:
                     entry["watchdog_enabled"] = en  # raw u32: 1 = on (anything else refused)
                 if to is not None:
@@ -644,7 +657,11 @@ class ODriveAdapter(DriveAdapter):
         """Read one endpoint of an axis (RxSdo opcode READ → TxSdo); raw u32 or None."""
         a = self.axes[axis]
         data = self.codec.encode("RxSdo", SDO_READ, endpoint, 0, 0)
-        send(can.Message(arbitration_id=frame_id(a.node_id, Cmd.RX_SDO), is_extended_id=False, data=data))
+        send(
+            can.Message(
+                arbitration_id=frame_id(a.node_id, Cmd.RX_SDO), is_extended_id=False, data=data
+            )
+        )
         want = frame_id(a.node_id, Cmd.TX_SDO)
         deadline = time.monotonic() + timeout_s
         while True:

@@ -9,7 +9,7 @@ import struct
 import cantools
 import odrive.enums as vendor
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ballbot_rt.protocol.profiles import odrive as od
@@ -63,7 +63,7 @@ _F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 _U32 = st.integers(0, 2**32 - 1)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(pos=_F32, vel=_F32, torque=_F32, err=_U32, state=st.integers(0, 255), flag=st.integers(0, 1))
 def test_codec_equals_cantools(
     pos: float, vel: float, torque: float, err: int, state: int, flag: int

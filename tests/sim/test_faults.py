@@ -174,6 +174,12 @@ def test_every_kind_is_documented_and_tested():
         "spoof",
         "flood",
         "push",
+        # the ODrive boards' kinds: tests/runtime/test_odrive_run.py (end to end)
+        "axis_error",
+        "disarm",
+        "heartbeat_loss",
+        "deaf",
+        "watchdog_off",
     }
     assert set(FAULT_KINDS) == tested
 

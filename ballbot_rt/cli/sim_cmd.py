@@ -140,6 +140,14 @@ def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
         f"heartbeats every {cfg.can.heartbeat_period_s:g} s",
         "  faults: " + ("; ".join(format_fault(f) for f in robot.faults) or "none"),
     ]
+    if robot.odrive is not None:
+        o = cfg.drives.odrive
+        boards = ", ".join(f"{b.name} = ODrive node {b.node_id}" for b in robot.odrive.boards)
+        lines.insert(
+            4,
+            f"  drive profile odrive (CANSimple {o.firmware}): {boards}; heartbeat "
+            f"{o.heartbeat_period_s * 1e3:g} ms, watchdog {o.watchdog_timeout_s * 1e3:g} ms",
+        )
     return "\n".join(lines)
 
 
@@ -162,6 +170,10 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
     codec = Codec.from_config(cfg)
     check_fault_targets((*faults_from_config(cfg), *faults), codec)  # all before the bus
     wanted = codec.schedule.simulator_rx_ids(codec)
+    if cfg.drives.profile == "odrive":  # the boards hear every frame addressed to them
+        from ..protocol.profiles import odrive
+
+        wanted = sorted(set(wanted) | set(odrive.board_rx_ids(cfg)))
     bus = open_bus(
         cfg.can, interface=args.interface, channel=args.channel, can_filters=id_filters(wanted)
     )
@@ -185,6 +197,8 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
         bus.shutdown()
     st = robot.stats
     rejected = st["cmd_bad_crc"] + st["cmd_bad_sender"] + st["cmd_bad_counter"]
+    if robot.odrive is not None:  # ODrive boards: Set_Input_Torque frames taken
+        st = {**st, "cmd_ok": robot.odrive.stats["torque"]}
     print(
         f"stopped: {robot.sync_count} SYNCs, simulated {robot.t_s:.3f} s, {st['sent']} frames "
         f"sent, {st['cmd_ok']} commands applied, {rejected} rejected"

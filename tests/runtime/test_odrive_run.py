@@ -110,7 +110,8 @@ def test_1m_diag_on_odrive_boards(odcfg: HwConfig, tmp_path: Path) -> None:
     assert names["Get_Encoder_Estimates RTR"] == 2 * cycles
     assert names["Get_Encoder_Estimates"] == 2 * cycles
     assert names["Set_Input_Torque"] == 2 * cycles
-    assert names["Set_Controller_Mode"] == 2 and names["Clear_Errors"] == 2  # bring-up
+    # bring-up, and the mode once more at arming
+    assert names["Set_Controller_Mode"] == 4 and names["Clear_Errors"] == 2
     assert names["Heartbeat"] > 0 and "Estop" not in names
     assert set(names) <= {
         "Get_Encoder_Estimates RTR", "Get_Encoder_Estimates", "Set_Input_Torque",

@@ -369,6 +369,11 @@ class ODriveAdapter(DriveAdapter):
         self._m_state = [msg(a.node_id, Cmd.SET_AXIS_STATE) for a in self.axes]
         self._m_rtr = [msg(a.node_id, Cmd.GET_ENCODER_ESTIMATES, rtr=True) for a in self.axes]
         self._m_estop = [msg(a.node_id, Cmd.ESTOP) for a in self.axes]
+        self._m_mode = [msg(a.node_id, Cmd.SET_CONTROLLER_MODE) for a in self.axes]
+        for m in self._m_mode:
+            c["Set_Controller_Mode"].st.pack_into(
+                m.data, 0, int(ControlMode.TORQUE_CONTROL), int(InputMode.PASSTHROUGH)
+            )
         # current [A] → motor torque [N·m] (signed into the motor's sense); rev → rad of θ
         self._nm_per_a = [a.direction * a.torque_constant_nm_per_a for a in self.axes]
         self._rad_per_rev = [a.direction * _TWO_PI / a.gear_ratio for a in self.axes]
@@ -519,6 +524,9 @@ class ODriveAdapter(DriveAdapter):
             self._enabled = enable
             self._enable_t = self._t
             target = _CLOSED_LOOP if enable else _IDLE
+            if enable:  # the mode once more: a board powered up after bring-up has it too
+                for m in self._m_mode:
+                    send(m)
             for i, m in enumerate(self._m_state):
                 self._st_state.pack_into(m.data, 0, target)
                 send(m)
@@ -790,3 +798,8 @@ def bus_load(codec: Any, cfg: Any, rate_hz: float | None = None) -> dict[str, An
         "load_percent_worst": 100.0 * (worst * rate + hb_worst) / bitrate,
         "frames": frames,
     }
+
+
+def board_rx_ids(cfg: Any) -> list[int]:
+    """Every id the configured boards receive (kernel filters of a simulated board)."""
+    return sorted(frame_id(a.node_id, cmd) for a in axes_from_config(cfg) for cmd in Cmd)

@@ -55,3 +55,19 @@ class FaultError(BallbotError):
         self.cycle = cycle
         at = f" at cycle {cycle}" if cycle is not None else ""
         super().__init__(f"FAULT{at}: {reason}")
+
+
+class DriveSetupError(BallbotError):
+    """A drive refused or did not answer its start-up configuration: nothing armed. Exit 3.
+
+    Raised before the loop starts (e.g. an SDO write aborted by a CiA 402 drive); the
+    message names the drive, the object (index:sub-index), the value and the abort code.
+    """
+
+    exit_code = 3
+
+    def __init__(self, drive: str, problem: str, *, abort_code: int | None = None) -> None:
+        self.drive = drive
+        self.problem = problem
+        self.abort_code = abort_code
+        super().__init__(f"{drive}: {problem} — nothing armed")

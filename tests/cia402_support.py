@@ -86,6 +86,7 @@ class Rig:
         gear_ratio: float = 4.0,
         counts_per_motor_rev: int = 4096,
     ) -> None:
+        self.channel = channel
         self.clock = FakeClock()
         self.port = RecordingPort()
         self.ctrl = _bus(channel)
@@ -117,11 +118,11 @@ class Rig:
                 start_drives(net, self.node_ids)
         self.settle()
 
-    def settle(self) -> None:
-        """Let the drives take every pending frame; collect the controller's."""
+    def settle(self) -> list[can.Message]:
+        """Let the drives take every pending frame; the controller's new frames."""
         for d in self.drives:
             d.poll(0.0)
-        self.collect()
+        return self.collect()
 
     def collect(self) -> list[can.Message]:
         """Frames that reached the controller since the last call."""
@@ -147,16 +148,16 @@ class Rig:
             word = cw[node] if isinstance(cw, dict) else cw
             self.send(c.Cia402Ids.for_node(node).rpdo1, self.cmd.encode(word, torque_permille))
         self.send(c.COB_ID_SYNC, self.sync.next())
-        self.settle()
-        return self.answers()
+        return self.answers(self.settle())
 
-    def answers(self) -> dict[int, tuple[int, ...]]:
-        """The last TPDO1 + TPDO2 of each drive among the collected frames."""
+    def answers(self, frames: list[can.Message] | None = None) -> dict[int, tuple[int, ...]]:
+        """The last TPDO1 + TPDO2 of each drive among ``frames`` (default: all collected)."""
+        frames = self.frames if frames is None else frames
         out: dict[int, tuple[int, ...]] = {}
         for node in self.node_ids:
             ids = c.Cia402Ids.for_node(node)
-            t1 = [m for m in self.frames if m.arbitration_id == ids.tpdo1]
-            t2 = [m for m in self.frames if m.arbitration_id == ids.tpdo2]
+            t1 = [m for m in frames if m.arbitration_id == ids.tpdo1]
+            t2 = [m for m in frames if m.arbitration_id == ids.tpdo2]
             if t1 and t2:
                 out[node] = self.tpdo1.decode(t1[-1].data) + self.tpdo2.decode(t2[-1].data)
         return out

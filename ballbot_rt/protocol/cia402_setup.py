@@ -49,6 +49,9 @@ __all__ = [
 
 #: SDO answer timeout [s] per transfer (canopen retries once).
 SDO_TIMEOUT_S = 0.3
+#: Receive timeout of the start-up network's notifier thread [s] (canopen's default 1 s
+#: would add up to 1 s to every start-up when the notifier is stopped).
+NOTIFIER_CYCLE_S = 0.02
 
 
 def drive_label(node_id: int, axis_name: str = "") -> str:
@@ -65,6 +68,7 @@ def sdo_network(bus: can.BusABC) -> Iterator[canopen.Network]:
     open afterwards, it is the caller's.
     """
     network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S  # the notifier's recv timeout bounds its stop
     network.connect()
     try:
         yield network

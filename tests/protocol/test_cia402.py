@@ -29,7 +29,9 @@ def od() -> canopen.ObjectDictionary:
     return canopen.import_od(str(c.EDS_PATH), NODE)
 
 
-def _var(od: canopen.ObjectDictionary, index: int, sub: int = 0) -> canopen.objectdictionary.ODVariable:
+def _var(
+    od: canopen.ObjectDictionary, index: int, sub: int = 0
+) -> canopen.objectdictionary.ODVariable:
     obj = od[index]
     return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[sub]
 
@@ -37,7 +39,10 @@ def _var(od: canopen.ObjectDictionary, index: int, sub: int = 0) -> canopen.obje
 def _same_type(fmt: str, var: canopen.objectdictionary.ODVariable) -> bool:
     ref = var.STRUCT_TYPES[var.data_type].format.lstrip("<")
     mine = fmt.lstrip("<")
-    return struct.calcsize("<" + mine) == struct.calcsize("<" + ref) and mine.islower() == ref.islower()
+    return (
+        struct.calcsize("<" + mine) == struct.calcsize("<" + ref)
+        and mine.islower() == ref.islower()
+    )
 
 
 # --- the EDS as canopen reads it --------------------------------------------------------
@@ -56,7 +61,9 @@ def test_eds_mandatory_objects_and_identity(od: canopen.ObjectDictionary) -> Non
     assert od[0x1000].access_type == "ro" and od[0x1001].access_type == "ro"
     identity = od[0x1018]
     assert isinstance(identity, canopen.objectdictionary.ODRecord)
-    assert [identity[s].data_type for s in (1, 2, 3, 4)] == [canopen.objectdictionary.UNSIGNED32] * 4
+    assert [identity[s].data_type for s in (1, 2, 3, 4)] == [
+        canopen.objectdictionary.UNSIGNED32
+    ] * 4
     assert od[0x6502].default & c.SUPPORTED_MODE_CST_BIT
 
 
@@ -174,7 +181,9 @@ def test_transitions_equal_canopen_transition_table() -> None:
     by_name = {s.name.replace("_", " "): s for s in c.PowerState}
     checked = 0
     for (src, dst), cw in State402.TRANSITIONTABLE.items():
-        if src == "START" or cw == 0 and src in ("NOT READY TO SWITCH ON", "FAULT REACTION ACTIVE"):
+        if src == "START" or (
+            cw == 0 and src in ("NOT READY TO SWITCH ON", "FAULT REACTION ACTIVE")
+        ):
             continue  # automatic transitions (0, 1, 14): no command
         qso = 6 if (src, dst) == ("QUICK STOP ACTIVE", "OPERATION ENABLED") else 2
         got = c.next_power_state(by_name[src], cw, previous_cw=0, quick_stop_option=qso)
@@ -439,7 +448,7 @@ def test_id_plan_refuses_a_collision() -> None:
         c.cia402_can_ids((0x21, 0x21))
     with pytest.raises(ProtocolError, match="both"):
         c.cia402_can_ids((0x21,), controller_node_id=0x21)
-    with pytest.raises(ProtocolError, match="1..127"):
+    with pytest.raises(ProtocolError, match=r"1\.\.127"):
         c.cia402_can_ids((0x80,))
 
 

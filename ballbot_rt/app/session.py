@@ -625,9 +625,8 @@ def build_summary(
         "config": config_to_dict(cfg),
     }
     if robot is not None:
-        r = cfg.model.r_ball_m
         summary["sim_truth"] = {
-            "position_m": [pl.position_m(r) for pl in robot.plant.planes],
+            "position_m": list(robot.plant.world_position_m()),
             "fallen": bool(robot.fallen),
             "drives_enabled": [bool(d.enabled) for d in robot.drives],
             "stats": dict(robot.stats),

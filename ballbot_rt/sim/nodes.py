@@ -52,8 +52,9 @@ from ..protocol.constants import (
 )
 from ..protocol.schedule import CONTROLLER, counter_delta
 from . import faults as _faults
+from .backend import PlantBackend, make_plant
 from .faults import Fault
-from .plant import ImuModel, Plant, PlantSpec, encoder_counts
+from .plant import ImuModel, encoder_counts
 
 __all__ = ["DriveNode", "SimulatedRobot"]
 
@@ -139,9 +140,7 @@ class SimulatedRobot:
             faults, cfg
         )
         streams = np.random.SeedSequence(self.seed).spawn(1 + len(self.faults))
-        self.plant = Plant(
-            PlantSpec.from_config(cfg), [math.radians(v) for v in cfg.sim.initial_tilt_deg]
-        )
+        self.plant: PlantBackend = make_plant(cfg)
         self.imu = ImuModel.from_config(cfg, np.random.default_rng(streams[0]))
         # one RNG stream per fault (by identity: two equal faults still draw independently)
         self._fault_rng = {
@@ -413,10 +412,11 @@ class SimulatedRobot:
             self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod
+        plant = self.plant
         for d in self.drives:
-            pl = self.plant.planes[d.axis]
-            pos = (encoder_counts(pl.theta, cpr) + pos_half) % pos_mod - pos_half
-            vel = pl.dtheta
+            pos = (encoder_counts(plant.encoder_angle_rad(d.axis), cpr) + pos_half) % pos_mod
+            pos -= pos_half
+            vel = plant.encoder_rate_radps(d.axis)
             f = d.faults
             mc = self._m_status[d.axis]
             if self._has_faults and self._active[d.name]:

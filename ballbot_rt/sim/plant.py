@@ -54,12 +54,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..config import HwConfig
 from ..model import ModelParams
 from ..model import energy as model_energy
+
+if TYPE_CHECKING:
+    from .backend import PlantBackend
 
 _CROSSING_ITERATIONS = 4  # regula-falsi steps locating a zero of θ̇ inside a sub-step
 _CROSSING_TOL_RADPS = 1e-9  # |θ̇| below this counts as the crossing (then set to 0)
@@ -506,6 +510,32 @@ class Plant:
         """Largest body angle of the two planes [rad]."""
         return max(abs(self.planes[0].phi), abs(self.planes[1].phi))
 
+    # --- the node layer's view (sim/backend.py PlantBackend) ----------------------------
+
+    def encoder_angle_rad(self, axis: int) -> float:
+        """Ball angle θ relative to the body of a plane [rad] (what the encoder measures)."""
+        return self.planes[axis].theta
+
+    def encoder_rate_radps(self, axis: int) -> float:
+        """θ̇ of a plane [rad/s]."""
+        return self.planes[axis].dtheta
+
+    def imu_truth(self, out: ImuSample) -> None:
+        """True pitch = φ_x, roll = φ_y and their rates; the planar model has no yaw."""
+        px, py = self.planes
+        out.pitch_rad = px.phi
+        out.roll_rad = py.phi
+        out.pitch_rate_radps = px.dphi
+        out.roll_rate_radps = py.dphi
+        out.yaw_rad = 0.0
+        out.yaw_rate_radps = 0.0
+
+    def world_position_m(self) -> tuple[float, float]:
+        """Ball position x = r (θ + φ) per plane [m] (body axes = world axes without yaw)."""
+        r = self.spec.model.r_ball_m
+        px, py = self.planes
+        return px.position_m(r), py.position_m(r)
+
 
 def encoder_counts(theta_rad: float, counts_per_rev: int) -> int:
     """Incremental-encoder reading of the ball angle: whole counts, floor (no rounding up)."""
@@ -513,15 +543,24 @@ def encoder_counts(theta_rad: float, counts_per_rev: int) -> int:
 
 
 class ImuSample:
-    """One IMU measurement: pitch = φ_x, roll = φ_y and their rates [rad, rad/s]."""
+    """One IMU measurement: pitch = φ_x, roll = φ_y, yaw ψ and their rates [rad, rad/s]."""
 
-    __slots__ = ("pitch_rad", "pitch_rate_radps", "roll_rad", "roll_rate_radps")
+    __slots__ = (
+        "pitch_rad",
+        "pitch_rate_radps",
+        "roll_rad",
+        "roll_rate_radps",
+        "yaw_rad",
+        "yaw_rate_radps",
+    )
 
     def __init__(self) -> None:
         self.pitch_rad = 0.0
         self.roll_rad = 0.0
         self.pitch_rate_radps = 0.0
         self.roll_rate_radps = 0.0
+        self.yaw_rad = 0.0
+        self.yaw_rate_radps = 0.0
 
 
 class ImuModel:
@@ -575,15 +614,16 @@ class ImuModel:
         self._zi += 1
         return z
 
-    def sample(self, plant: Plant) -> ImuSample:
+    def sample(self, plant: PlantBackend) -> ImuSample:
         """Measure now; returns the (possibly delayed) sample to report this cycle."""
-        px, py = plant.planes
         slot = self._ring[self._head]
+        plant.imu_truth(slot)
         n, nr, bias = self._noise, self._rate_noise, self._bias
-        slot.pitch_rad = px.phi + bias + (n * self._normal() if n > 0.0 else 0.0)
-        slot.roll_rad = py.phi + bias + (n * self._normal() if n > 0.0 else 0.0)
-        slot.pitch_rate_radps = px.dphi + (nr * self._normal() if nr > 0.0 else 0.0)
-        slot.roll_rate_radps = py.dphi + (nr * self._normal() if nr > 0.0 else 0.0)
+        # (truth + bias) + noise, in this order: the sums are bit-for-bit those of before
+        slot.pitch_rad = slot.pitch_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
+        slot.roll_rad = slot.roll_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
+        slot.pitch_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
+        slot.roll_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
         size = len(self._ring)
         self._head = (self._head + 1) % size
         if self._filled < size:

@@ -238,6 +238,7 @@ MODEL_BOUNDS: dict[str, dict[str, float]] = {
     "d_coulomb_nm": {"ge": 0.0, "le": 1000.0},
     "d_viscous_nms": {"ge": 0.0, "le": 1000.0},
     "g_mps2": {"ge": 1.0, "le": 30.0},
+    "i_body_yaw_kgm2": {"gt": 0.0, "le": 10_000.0},
 }
 
 

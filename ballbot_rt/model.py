@@ -30,6 +30,10 @@ class ModelParams:
     d_coulomb_nm: float = 4.39
     d_viscous_nms: float = 0.1772
     g_mps2: float = 9.81
+    # Not in Table I: the body's moment of inertia about its own long (yaw) axis, for the
+    # 3-D plant and the heading control (docs/DESIGN.md §8). An estimate: a 51.7 kg body
+    # of ~0.4 m diameter with its mass spread out to the shell, ½ m r² ≈ 1 … 2 kg·m².
+    i_body_yaw_kgm2: float = 2.0
 
     # Derived inertia groups (Eq. 2, text below Eq. 5).
     @property
@@ -59,15 +63,35 @@ class ModelParams:
             d_coulomb_nm=self.d_coulomb_nm * friction,
             d_viscous_nms=self.d_viscous_nms * friction,
             g_mps2=self.g_mps2,
+            i_body_yaw_kgm2=self.i_body_yaw_kgm2 * inertia,
         )
 
     def frictionless(self) -> ModelParams:
         """A copy with both friction terms (D_c, D_v) zero."""
         return self.scaled(friction=0.0)
 
+    def planar_dict(self) -> dict[str, float]:
+        """The fields Eq. 1 (the planar model, hence a plan) depends on → value."""
+        return {name: getattr(self, name) for name in PLANAR_FIELDS}
+
     def as_dict(self) -> dict[str, float]:
         """Field name → value (SI units, as the names say)."""
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+
+#: What the planar model of Eq. 1 (and so a plan, docs/DESIGN.md §6.1) depends on: Table I.
+#: The yaw inertia is for the 3-D plant and the heading control only.
+PLANAR_FIELDS = (
+    "m_body_kg",
+    "m_ball_kg",
+    "r_ball_m",
+    "l_com_m",
+    "i_body_kgm2",
+    "i_ball_kgm2",
+    "d_coulomb_nm",
+    "d_viscous_nms",
+    "g_mps2",
+)
 
 
 # --- Eq. 2–5: the terms of M q̈ + C + G + D = [τ, 0]ᵀ -------------------------------

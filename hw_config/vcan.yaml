@@ -16,6 +16,7 @@ model:                      # Table I of the paper
   d_coulomb_nm: 4.39        # Coulomb friction torque, ball–body joint
   d_viscous_nms: 0.1772     # viscous friction, N·m·s/rad
   g_mps2: 9.81
+  i_body_yaw_kgm2: 2.0      # not in Table I: body inertia about its long axis (estimate, §8)
 
 limits:
   max_tilt_deg: 5.0         # the planner keeps |φ| below this

@@ -701,7 +701,7 @@ def build_plan(
     meta = {
         "schema": SCHEMA,
         "rate_hz": rate,
-        "model": p.as_dict(),
+        "model": p.planar_dict(),  # what the plan depends on (Table I)
         "limits": config_to_dict(cfg.limits),
         "planner": {
             "method": info.method,

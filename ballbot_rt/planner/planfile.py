@@ -53,6 +53,7 @@ import numpy as np
 from ..config import MAX_RATE_HZ, MODEL_BOUNDS, Limits
 from ..errors import PlanError
 from ..fileio import atomic_path, read_npy_header
+from ..model import PLANAR_FIELDS
 
 SCHEMA = "ballbot-plan/1"
 COLUMNS = ("phi", "dphi", "ddphi", "theta", "dtheta", "pos", "vel", "tau_ff")
@@ -268,7 +269,11 @@ META_SCHEMA: _Check = _obj(
         "schema": _str(equals=SCHEMA),
         "rate_hz": _num(0.0, MAX_RATE_HZ, lo_open=True),
         "t_f": _num(0.0, MAX_PLAN_DURATION_S, lo_open=True),
-        "model": _obj({name: _bounded(b) for name, b in MODEL_BOUNDS.items()}),
+        # Table I is required (a plan depends on it); the yaw inertia may be present
+        "model": _obj(
+            {name: _bounded(MODEL_BOUNDS[name]) for name in PLANAR_FIELDS},
+            {name: _bounded(b) for name, b in MODEL_BOUNDS.items() if name not in PLANAR_FIELDS},
+        ),
         "planner": _obj(
             {
                 "method": _str(64),

@@ -42,7 +42,7 @@ def check_plan_matches_model(plan_meta: dict[str, Any], cfg: HwConfig, plan_path
     model = plan_meta.get("model")
     if not isinstance(model, dict):
         raise PlanError(f"{plan_path}: meta.model missing — cannot check the plan fits this robot")
-    ours = cfg.model.as_dict()
+    ours = cfg.model.planar_dict()  # a plan depends on Table I only (not the yaw inertia)
     for name, value in ours.items():
         theirs = model.get(name)
         if not isinstance(theirs, (int, float)) or isinstance(theirs, bool):

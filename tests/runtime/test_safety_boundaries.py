@@ -154,9 +154,10 @@ def test_a_plan_without_a_model_value_is_refused(hw: HwConfig) -> None:
     from ballbot_rt.errors import PlanError
     from ballbot_rt.runtime.safety import check_plan_matches_model
 
-    model = hw.model.as_dict()
+    model = hw.model.planar_dict()  # what a plan depends on: Table I
     meta = {"model": dict(model), "rate_hz": hw.control.rate_hz}
     check_plan_matches_model(meta, hw, "p.npz")  # the control: complete, it passes
+    assert "i_body_yaw_kgm2" not in model  # the yaw inertia is not a plan's concern
     for name in model:
         for bad in (None, "1.0", True):
             broken = {**meta, "model": {k: v for k, v in model.items() if k != name}}

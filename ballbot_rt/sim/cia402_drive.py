@@ -56,7 +56,7 @@ from ..protocol.cia402 import (
     quick_stop_stays_active,
     statusword,
 )
-from .plant import Plant
+from .backend import PlantBackend
 
 log = logging.getLogger(__name__)
 
@@ -90,9 +90,13 @@ class AxisPort(Protocol):
 
 
 class PlantPort:
-    """:class:`AxisPort` over :class:`ballbot_rt.sim.plant.Plant`: τ → current τ / k_t."""
+    """:class:`AxisPort` over the simulator's plant (:class:`.backend.PlantBackend`).
 
-    def __init__(self, plant: Plant) -> None:
+    τ → drive current setpoint τ / k_t (the plant's drive lag and current limit apply);
+    θ, θ̇ are the plant's encoder truth about the body axis.
+    """
+
+    def __init__(self, plant: PlantBackend) -> None:
         self.plant = plant
         self._kt = plant.spec.torque_per_amp_nm  # ball–body torque per drive ampere
 
@@ -101,12 +105,12 @@ class PlantPort:
         self.plant.set_current(axis, torque_nm / self._kt)
 
     def ball_angle_rad(self, axis: int) -> float:
-        """θ of the plant's plane ``axis`` [rad]."""
-        return self.plant.planes[axis].theta
+        """Encoder angle θ of ``axis`` [rad]."""
+        return self.plant.encoder_angle_rad(axis)
 
     def ball_rate_radps(self, axis: int) -> float:
-        """θ̇ of the plant's plane ``axis`` [rad/s]."""
-        return self.plant.planes[axis].dtheta
+        """Encoder rate θ̇ of ``axis`` [rad/s]."""
+        return self.plant.encoder_rate_radps(axis)
 
 
 def _u(fmt: str, data: bytes | bytearray) -> int:

@@ -16,7 +16,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol import cia402 as c
 from ballbot_rt.sim.cia402_drive import PlantPort, SimulatedCia402Drive
-from ballbot_rt.sim.plant import Plant
+from ballbot_rt.sim.backend import make_plant
 
 from ..cia402_support import SETTINGS, Rig, serving
 
@@ -370,7 +370,7 @@ def test_tpdo_values_agree_with_canopens_own_decoding(enabled: Rig) -> None:
 def test_plant_port_drives_the_plant(hw: HwConfig, virtual_channel: str) -> None:
     import can
 
-    plant = Plant.from_config(hw)
+    plant = make_plant(hw)
     plant.planes[1].theta, plant.planes[1].dtheta = 0.3, 2.0
     port = PlantPort(plant)
     kt = hw.limits.torque_per_amp_nm

@@ -15,8 +15,8 @@ from canopen.sdo.exceptions import SdoAbortedError
 
 from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol import cia402 as c
-from ballbot_rt.sim.cia402_drive import PlantPort, SimulatedCia402Drive
 from ballbot_rt.sim.backend import make_plant
+from ballbot_rt.sim.cia402_drive import PlantPort, SimulatedCia402Drive
 
 from ..cia402_support import SETTINGS, Rig, serving
 

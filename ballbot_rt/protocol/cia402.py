@@ -22,30 +22,57 @@ from pathlib import Path
 from ..errors import ProtocolError
 
 __all__ = [
+    "COB_ID_SYNC",
     "CONTROLLER_NODE_ID",
+    "CW_FAULT_RESET_BIT",
     "DEFAULT_DRIVE_NODE_IDS",
+    "DEVICE_PROFILE_402",
     "EDS_PATH",
+    "EMCY_CLASSES",
+    "EMCY_CODES",
+    "EMCY_FRAME",
     "EMCY_HEARTBEAT_ERROR",
+    "EMCY_PDO_LENGTH",
+    "EMCY_SYNC_LENGTH",
+    "HEARTBEAT_OPERATIONAL",
+    "MODE_CYCLIC_SYNCHRONOUS_TORQUE",
+    "OBJECT_FORMAT",
+    "PDOS",
+    "PDO_COB_ID_INVALID",
     "RPDO1",
+    "SUPPORTED_MODE_CST_BIT",
+    "SW_REMOTE",
+    "SW_VOLTAGE_ENABLED",
+    "SW_WARNING",
+    "SYNC_OVERFLOW_MAX",
     "TPDO1",
     "TPDO2",
+    "TRANSMISSION_EVERY_SYNC",
     "AbortConnection",
     "Cia402Ids",
+    "Cia402Settings",
     "Command",
+    "CommandCodec",
+    "DriveScaling",
+    "NmtCommand",
     "NmtState",
     "Od",
     "PdoCodec",
     "PdoLayout",
     "PowerState",
+    "SdoStep",
     "StatusFault",
     "SyncEncoder",
     "check_status",
     "cia402_can_ids",
+    "configuration_steps",
     "decode_emcy",
     "decode_power_state",
+    "emcy_description",
     "emcy_reason",
     "enable_controlword",
     "next_power_state",
+    "quick_stop_stays_active",
     "status_reason",
     "statusword",
 ]
@@ -65,8 +92,6 @@ TRANSMISSION_EVERY_SYNC = 1
 PDO_COB_ID_INVALID = 0x8000_0000
 #: Largest SYNC counter overflow value 0x1019 (0: SYNC without counter; 1 is reserved).
 SYNC_OVERFLOW_MAX = 240
-#: Target torque / max torque are per mille of the rated torque 0x6076.
-PER_MILLE = 1000
 
 
 class Od(enum.IntEnum):
@@ -181,8 +206,6 @@ class PowerState(enum.Enum):
 SW_VOLTAGE_ENABLED = 0x0010
 SW_WARNING = 0x0080
 SW_REMOTE = 0x0200
-SW_TARGET_REACHED = 0x0400
-SW_INTERNAL_LIMIT = 0x0800
 
 #: Decode order: the 0x6F states first (they are the more specific masks).
 _DECODE_ORDER = (
@@ -479,6 +502,10 @@ class NmtState(enum.IntEnum):
     PRE_OPERATIONAL = 0x7F
 
 
+#: The controller's CiA 301 heartbeat payload while it runs (id 0x700 + its node id).
+HEARTBEAT_OPERATIONAL = bytes((NmtState.OPERATIONAL,))
+
+
 class NmtCommand(enum.IntEnum):
     """NMT command specifier (frame 0x000 = [command, node id]; node 0 = all)."""
 
@@ -556,14 +583,14 @@ class PdoCodec:
     a frame of the wrong length raises :class:`ProtocolError`.
     """
 
-    __slots__ = ("_limits", "_struct", "dlc", "layout")
+    __slots__ = ("_limits", "dlc", "frame", "layout")
 
     def __init__(self, layout: PdoLayout) -> None:
         fields = "".join(_FIELD_FORMAT[OBJECT_FORMAT[obj]] for obj in layout.objects)
         self.layout = layout
-        self._struct = struct.Struct("<" + fields)
+        self.frame = struct.Struct("<" + fields)  # the layout's one precompiled struct
         self._limits = tuple(_LIMITS[f] for f in fields)
-        self.dlc = self._struct.size
+        self.dlc = self.frame.size
 
     def encode(self, *values: float) -> bytes:
         """Pack raw values (saturated, rounded) into the PDO frame."""
@@ -577,14 +604,14 @@ class PdoCodec:
                 raise ProtocolError(f"{self.layout.name}: not a number: {v!r}")
             r = v if isinstance(v, int) else (hi if v >= hi else lo if v <= lo else round(v))
             raw.append(hi if r > hi else (lo if r < lo else r))
-        return self._struct.pack(*raw)
+        return self.frame.pack(*raw)
 
     def decode(self, data: bytes | bytearray) -> tuple[int, ...]:
         """Unpack a received PDO frame into its raw values."""
         if not isinstance(data, bytes | bytearray) or len(data) != self.dlc:
             n = len(data) if isinstance(data, bytes | bytearray) else type(data).__name__
             raise ProtocolError(f"{self.layout.name}: frame has {n} bytes, the PDO {self.dlc}")
-        return self._struct.unpack(data)
+        return self.frame.unpack(data)
 
 
 class CommandCodec:
@@ -593,7 +620,7 @@ class CommandCodec:
     __slots__ = ("_pack", "max_permille")
 
     def __init__(self, max_torque_permille: int = 0x7FFF) -> None:
-        self._pack = struct.Struct("<Hh").pack
+        self._pack = PdoCodec(RPDO1).frame.pack
         self.max_permille = max_torque_permille
 
     def encode(self, controlword: int, torque_permille: float) -> bytes:

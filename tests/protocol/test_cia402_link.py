@@ -66,12 +66,14 @@ def loop(virtual_channel: str) -> Iterator[Loop]:
 
 
 def test_enable_then_torque_one_cycle_later(loop: Loop) -> None:
-    for k in range(6):
+    cycles = 0
+    while not all(link.enabled for link in loop.links):
         assert loop.cycle(True, 1.0) == [None, None]  # unarmed: not yet enabled is no fault
-        if all(link.enabled for link in loop.links):
-            break
-    assert all(link.enabled and link.fresh for link in loop.links)
-    assert k == 3  # shutdown, switch on, enable operation acted at SYNCs 2–4; seen at 4
+        cycles += 1
+        assert cycles <= 6
+    assert all(link.fresh for link in loop.links)
+    # shutdown, switch on, enable operation sent in cycles 1–3, acted on at SYNCs 2–4
+    assert cycles == 4
     loop.cycle(True, 1.0)
     assert loop.rig.port.torque_nm[0] == pytest.approx(1.0, abs=SCALING.ball_torque_nm(1))
     assert loop.links[0].torque_actual_permille == round(1.0 / SCALING.ball_torque_nm(1))

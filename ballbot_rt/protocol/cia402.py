@@ -3,11 +3,12 @@
 The facts of the CiA 402 drive profile in one place (docs/DESIGN.md §9.2): object
 indices, controlword commands and statusword states, the pure power state machine (the
 simulated drive runs it, the controller's status decoder reads it), the cyclic PDO
-layout and its precompiled codec (the loop's fast path, like :mod:`.codec`: one
-``struct.Struct`` per PDO, no per-field loop), the CiA 301 SYNC encoder, EMCY decoding
-and the node/COB-ID plan. The non-cyclic side (NMT, SDO configuration) is
-:mod:`.cia402_setup`; the object types are those of ``hw_config/cia402_drive.eds``
-(``tests/protocol/test_cia402.py`` checks both against the ``canopen`` library).
+layout and its codec (one precompiled ``struct.Struct`` per PDO, like :mod:`.codec`; the
+loop's per-cycle side is :mod:`.cia402_link`), the CiA 301 SYNC encoder, EMCY decoding,
+the node/COB-ID plan and the per-cycle frame lengths for the bus load. The non-cyclic
+side (NMT, SDO configuration) is :mod:`.cia402_setup`; the object types are those of
+``hw_config/cia402_drive.eds`` (``tests/protocol/test_cia402.py`` checks both against
+the ``canopen`` library).
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ __all__ = [
     "check_status",
     "cia402_can_ids",
     "configuration_steps",
+    "cycle_frame_dlcs",
     "decode_emcy",
     "decode_power_state",
     "emcy_description",
@@ -708,6 +710,15 @@ def cia402_can_ids(
         put(d.sdo_rx, f"{name} SDO request")
         put(d.heartbeat, f"{name} heartbeat")
     return ids
+
+
+def cycle_frame_dlcs(n_drives: int = 2, sync_overflow: int = 16) -> tuple[int, ...]:
+    """DLCs of the profile's frames in one cycle: SYNC, then per drive TPDO1, TPDO2, RPDO1.
+
+    For the bus load (§4.5 formula, :mod:`.busload`); the CiA 301 heartbeats (DLC 1) are
+    the periodic part, the IMU's frames are the project protocol's.
+    """
+    return (1 if sync_overflow else 0,) + (TPDO1.dlc, TPDO2.dlc, RPDO1.dlc) * n_drives
 
 
 # --- SDO configuration (the steps; :mod:`.cia402_setup` runs them) -----------------------

@@ -464,3 +464,24 @@ def test_scaling_round_trips(angle: float, rate: float, torque: float) -> None:
     assert abs(s.ball_rate_radps(s.velocity_incps(rate)) - rate) <= step
     assert s.ball_torque_nm(s.torque_permille(torque)) == pytest.approx(torque, abs=1e-9)
     assert s.ball_torque_nm(1000) == pytest.approx(0.8 * 4.0)  # rated torque × gear
+
+
+def test_bus_load_numbers_of_design_9_2() -> None:
+    """docs/DESIGN.md §9.2's bus-load figures, from the one formula (protocol/busload.py)."""
+    from ballbot_rt.protocol.busload import bus_load_fraction, frame_bits
+
+    dlcs = c.cycle_frame_dlcs()
+    assert dlcs == (1, 6, 6, 4, 6, 6, 4)
+    assert sum(frame_bits(n, stuffed=False) for n in dlcs) == 593
+    assert sum(frame_bits(n) for n in dlcs) == 715
+
+    def load(rate_hz: float, extra: tuple[int, ...] = (), stuffed: bool = False) -> float:
+        return bus_load_fraction(dlcs + extra, rate_hz, 1_000_000, 3, 0.1, 1, stuffed=stuffed)
+
+    assert (round(100 * load(500), 1), round(100 * load(500, stuffed=True), 1)) == (29.8, 35.9)
+    assert (round(100 * load(1000), 1), round(100 * load(1000, stuffed=True), 1)) == (59.5, 71.7)
+    imu = (7, 6)  # IMU_ANGLES, IMU_RATES (hw_config/ballbot.dbc)
+    assert round(100 * load(500, imu), 1) == 39.7
+    assert round(100 * load(500, imu, stuffed=True), 1) == 47.9
+    assert round(100 * load(1000, imu, stuffed=True)) == 96
+    assert c.cycle_frame_dlcs(sync_overflow=0)[0] == 0

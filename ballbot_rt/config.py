@@ -193,7 +193,7 @@ class DriveAxisConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ODriveConfig:
-    """``drives.odrive``: CANSimple settings the drives must have (docs/DESIGN.md §9.2)."""
+    """``drives.odrive``: CANSimple settings the drives must have (docs/DESIGN.md §9.3)."""
 
     firmware: str = _f(default="0.6.11", choices=("0.6.11",))
     encoder_request: str = _f(default="rtr_after_sync", choices=("rtr_after_sync",))
@@ -279,6 +279,7 @@ MODEL_BOUNDS: dict[str, dict[str, float]] = {
     "d_coulomb_nm": {"ge": 0.0, "le": 1000.0},
     "d_viscous_nms": {"ge": 0.0, "le": 1000.0},
     "g_mps2": {"ge": 1.0, "le": 30.0},
+    "i_body_yaw_kgm2": {"gt": 0.0, "le": 10_000.0},
 }
 
 

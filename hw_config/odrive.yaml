@@ -1,7 +1,7 @@
 # CMU ballbot on two ODrive boards (CANSimple, firmware 0.6.11) — hardware configuration
 # (SI units unless the key names another unit). Same robot as ballbot.yaml; the drives
 # speak ODrive CANSimple (hw_config/odrive.dbc), the IMU the project's protocol.
-# Bring-up: README "ODrive robot". docs/DESIGN.md §9.2.
+# Bring-up: README "ODrive robot". docs/DESIGN.md §9.3.
 # Loaded and validated by ballbot_rt.config.load_config: unknown/missing keys are errors.
 
 model:                      # Table I of the paper
@@ -11,6 +11,7 @@ model:                      # Table I of the paper
   l_com_m: 0.69
   i_body_kgm2: 37.1873
   i_ball_kgm2: 0.0174
+  i_body_yaw_kgm2: 2.0      # not in Table I: body inertia about its long axis (estimate, §8)
   d_coulomb_nm: 4.39        # Coulomb friction torque, ball–body joint
   d_viscous_nms: 0.1772     # viscous friction, N·m·s/rad
   g_mps2: 9.81

@@ -206,7 +206,7 @@ def _odrive_report(
     duration_s: float,
 ) -> dict[str, Any]:
     """Each ODrive axis: state and errors (heartbeat, Get_Error) and its watchdog settings
-    (endpoint reads); ``problems`` lists what refuses arming (docs/DESIGN.md §9.2)."""
+    (endpoint reads); ``problems`` lists what refuses arming (docs/DESIGN.md §9.3)."""
 
     def send(m: Any) -> None:
         bus.send(m)

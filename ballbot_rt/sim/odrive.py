@@ -1,6 +1,6 @@
 """Simulated ODrive boards (CANSimple 0.6.x) on the plant: one per configured axis.
 
-What a real ODrive does that the controller relies on (docs/DESIGN.md §9.2): answers a
+What a real ODrive does that the controller relies on (docs/DESIGN.md §9.3): answers a
 remote ``Get_Encoder_Estimates`` with position [rev] and velocity [rev/s] of the motor;
 applies ``Set_Input_Torque`` [N·m at the motor] only in ``CLOSED_LOOP_CONTROL`` with
 torque control; enters / leaves it on ``Set_Axis_State``; ``Estop`` disarms with
@@ -252,13 +252,15 @@ class ODriveSim:
     # --- sending ------------------------------------------------------------------------
 
     def _send_encoder(self, b: ODriveBoard) -> None:
-        pl = self.robot.plant.planes[b.axis]
+        plant = self.robot.plant
         s = b.spec
         # the encoder quantises the ball angle like the native drive's (counts per ball
         # revolution), then the board reports motor turns
-        theta_q = encoder_counts(pl.theta, self._cpr) * 2.0 * math.pi / self._cpr
+        theta = plant.encoder_angle_rad(b.axis)
+        theta_q = encoder_counts(theta, self._cpr) * 2.0 * math.pi / self._cpr
         k = s.direction * s.gear_ratio / (2.0 * math.pi)
-        self._send(b, od.Cmd.GET_ENCODER_ESTIMATES, self._st_enc.pack(theta_q * k, pl.dtheta * k))
+        rate = plant.encoder_rate_radps(b.axis)
+        self._send(b, od.Cmd.GET_ENCODER_ESTIMATES, self._st_enc.pack(theta_q * k, rate * k))
 
     def _heartbeats(self) -> None:
         for b in self.boards:

@@ -1,4 +1,4 @@
-"""The ODrive CANSimple profile end to end (docs/DESIGN.md §9.2): the committed robot
+"""The ODrive CANSimple profile end to end (docs/DESIGN.md §9.3): the committed robot
 config ``hw_config/odrive.yaml`` against the simulated ODrive boards, in lockstep.
 
 * the 1 m diagonal reaches the goal within today's tolerances, and ``can.log`` holds

@@ -1,4 +1,4 @@
-"""ODrive CANSimple profile (firmware 0.6.x, written against 0.6.11; docs/DESIGN.md §9.2).
+"""ODrive CANSimple profile (firmware 0.6.x, written against 0.6.11; docs/DESIGN.md §9.3).
 
 Wire facts (``hw_config/odrive.dbc`` is their home; the enums below are checked against
 the vendor's ``odrive.enums`` by tests/protocol/test_odrive_profile.py):
@@ -744,7 +744,7 @@ def watchdog_problems(report: Mapping[str, Any], cfg: Any) -> list[str]:
 
 
 def bus_load(codec: Any, cfg: Any, rate_hz: float | None = None) -> dict[str, Any]:
-    """Bus load of the ODrive profile's cycle (docs/DESIGN.md §4.5 formula, §9.2 frames).
+    """Bus load of the ODrive profile's cycle (docs/DESIGN.md §4.5 formula, §9.3 frames).
 
     Per cycle: the project's SYNC and IMU answers, per axis a remote request (no data
     field), its 8-byte encoder answer and the 8-byte torque command; per second: the

@@ -527,12 +527,15 @@ class ODriveAdapter(DriveAdapter):
             if enable:  # the mode once more: a board powered up after bring-up has it too
                 for m in self._m_mode:
                     send(m)
-            for i, m in enumerate(self._m_state):
+            for i in range(len(self._m_state)):
+                m = self._m_state[i]
                 self._st_state.pack_into(m.data, 0, target)
                 send(m)
                 if enable:
                     self._seen_closed[i] = False
-        for i, m in enumerate(self._m_torque):
+        torque = self._m_torque
+        for i in range(len(torque)):  # no iterator objects on the per-cycle path
+            m = torque[i]
             cur = currents_a[i] if enable else 0.0
             # Validated before it reaches a motor: NaN → 0, clamped to the drive limit.
             if cur != cur or not enable:  # NaN

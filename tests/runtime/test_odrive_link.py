@@ -47,7 +47,7 @@ def _hb(node: int, error: int, state: int) -> can.Message:
 
 
 def test_only_an_answer_after_this_cycles_request_is_fresh(setup) -> None:
-    link, board, cfg = setup
+    link, board, _cfg = setup
     f = link.frames
     link.begin_cycle(0, 0.0)
     board.send(_enc(16, 20.0))  # queued before the SYNC: answers an earlier request

@@ -22,6 +22,7 @@ After the schema: every number finite, cross-field limits, the worst-case bus lo
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import stat
@@ -672,10 +673,16 @@ def _check_bounds(value: Any, src: str, key: str, meta: dict[str, Any]) -> None:
             raise ConfigError(src, key, f"expected a value {word} {meta[op]:g}, got {_show(value)}")
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """The schema class's resolved annotations (once per class: every load re-used them)."""
+    return typing.get_type_hints(cls)
+
+
 def _build(
     cls: type, data: dict[str, Any], src: str, prefix: str, skip: set[str] = frozenset()
 ) -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
     unknown = sorted(set(data) - set(fields))
     if unknown:

@@ -47,6 +47,7 @@ MAX_YAML_NODES = 20_000  # nodes after alias expansion (the schema has ~150)
 MAX_SAFETY_WINDOW_MS = 100.0
 MAX_HEARTBEAT_TIMEOUT_MS = 1000.0  # a node silent this long is gone
 MAX_DRIVE_WATCHDOG_MS = 100.0  # the drives coast at most this long without commands
+PLANT_BACKENDS = ("planar", "mujoco")  # sim.plant: the simulator's physics (DESIGN.md §8.1)
 
 
 def _f(*, default: Any = dataclasses.MISSING, **bounds: Any) -> Any:
@@ -204,6 +205,17 @@ class SimConfig:
     # (x, y) body angles at start
     initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
     faults: list[FaultSpec] = _f(default=[])
+    # Plant backend (docs/DESIGN.md §8.1): the planar model of Eq. 1 or the 3-D MuJoCo one.
+    plant: str = _f(default="planar", choices=PLANT_BACKENDS)
+    # MuJoCo steps per control period (RK4; 1 = 2 ms at 500 Hz: within µm of the planar
+    # RK4 at 4 sub-steps, docs/DESIGN.md §8.3). `substeps` is the planar plant's.
+    mujoco_substeps: int = _f(default=1, ge=1, le=100)
+    # MuJoCo plant only (docs/DESIGN.md §8.2): ball–floor friction [sliding (1),
+    # torsional (m), rolling (m)], contact solref [time constant s, damping ratio] and
+    # solimp [d_min, d_max, width m]. Rolling 0 = no rolling resistance (as Eq. 1).
+    floor_friction: list[float] = _f(default=[1.0, 0.01, 0.0], items={"ge": 0.0, "le": 10.0})
+    contact_solref: list[float] = _f(default=[0.001, 1.0], items={"gt": 0.0, "le": 10.0})
+    contact_solimp: list[float] = _f(default=[0.99, 0.999, 0.0001], items={"ge": 0.0, "le": 1.0})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -420,6 +432,20 @@ def _cross_check(cfg: HwConfig) -> None:
         )
     if len(cfg.sim.initial_tilt_deg) != 2:
         raise ConfigError(src, "sim.initial_tilt_deg", "expected a list of 2 numbers [x, y]")
+    sim = cfg.sim
+    if len(sim.floor_friction) != 3 or sim.floor_friction[0] <= 0.0:
+        raise ConfigError(
+            src, "sim.floor_friction", "expected [sliding > 0, torsional m, rolling m]"
+        )
+    if len(sim.contact_solref) != 2:
+        raise ConfigError(src, "sim.contact_solref", "expected [time constant s, damping ratio]")
+    dmin_dmax_width = sim.contact_solimp
+    if len(dmin_dmax_width) != 3 or not (
+        0.0 < dmin_dmax_width[0] <= dmin_dmax_width[1] < 1.0 and dmin_dmax_width[2] > 0.0
+    ):
+        raise ConfigError(
+            src, "sim.contact_solimp", "expected [d_min, d_max, width m], 0 < d_min ≤ d_max < 1"
+        )
     s = cfg.safety
     # A threshold beyond what the sensors can report never trips.
     for key, value, bound_key, bound in (

@@ -9,6 +9,7 @@ traceback only with ``--debug``), 2 bad input (``error: …``, nothing written),
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import os
@@ -21,9 +22,12 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import EXIT_RECORDS_INCOMPLETE, BallbotError, UsageError
+
+if TYPE_CHECKING:
+    from ..config import HwConfig
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -37,6 +41,7 @@ __all__ = [
     "EXIT_USAGE",
     "ArgumentParser",
     "StartupInterrupted",
+    "add_plant_option",
     "bounded_float",
     "bounded_int",
     "check_log_dir",
@@ -49,6 +54,7 @@ __all__ = [
     "run_main",
     "run_name",
     "safe_run_name",
+    "with_plant",
 ]
 
 DEBUG_FLAG = "--debug"
@@ -397,3 +403,22 @@ def check_out_path(path: str, option: str) -> Path:
     except ValueError as exc:  # e.g. an embedded NUL
         raise UsageError(f"{option} {path!r}: {exc}") from None
     return p
+
+
+def add_plant_option(p: argparse.ArgumentParser) -> None:
+    """``--plant planar|mujoco``: the simulator's plant backend, overriding ``sim.plant``."""
+    from ..config import PLANT_BACKENDS
+
+    p.add_argument(
+        "--plant",
+        choices=PLANT_BACKENDS,
+        help="simulator plant: planar (Eq. 1 per plane) or mujoco (3-D rigid bodies, "
+        "docs/DESIGN.md §8) (default sim.plant)",
+    )
+
+
+def with_plant(cfg: HwConfig, plant: str | None) -> HwConfig:
+    """``cfg`` with ``sim.plant`` = ``plant`` (unchanged when ``plant`` is None)."""
+    if plant is None or plant == cfg.sim.plant:
+        return cfg
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, plant=plant))

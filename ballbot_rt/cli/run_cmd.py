@@ -28,6 +28,7 @@ from .common import (
     EXIT_FAULT,
     EXIT_OK,
     EXIT_RECORDS_INCOMPLETE,
+    add_plant_option,
     bounded_float,
     bounded_int,
     check_log_dir,
@@ -37,6 +38,7 @@ from .common import (
     phase,
     run_name,
     safe_run_name,
+    with_plant,
 )
 
 RUN_EPILOG = """\
@@ -97,6 +99,7 @@ def _bus_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--interface", help="override can.interface (socketcan, virtual)")
     p.add_argument("--channel", help="override can.channel (e.g. can0, vcan0)")
+    add_plant_option(p)
 
 
 def _loop_options(p: argparse.ArgumentParser) -> None:
@@ -270,6 +273,10 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
     from ..runtime.loop import RunSpec
 
     cfg = load_robot_config(args.hw)
+    plant = getattr(args, "plant", None)
+    if plant is not None and not args.sim:
+        raise UsageError("--plant chooses the built-in simulator's plant: use it with --sim")
+    cfg = with_plant(cfg, plant)
     # --lockstep without --sim: the simulator is another process (``ballbot-rt sim
     # --lockstep`` over vcan); the loop then waits for each cycle's frames instead of polling.
     if args.sim and (args.interface or args.channel):

@@ -1,6 +1,7 @@
 """``ballbot-rt sim``: the plant simulator as its own process, on any configured bus.
 
     ballbot-rt sim [--hw FILE] [--interface socketcan|virtual] [--channel CH] [--lockstep]
+                   [--plant planar|mujoco]
                    [--fault KIND@T[:ARGS]]… [--seed N] [--duration S]
 
 It plays the IMU and both drive nodes (ballbot_rt.sim.nodes) until SIGINT/SIGTERM (or
@@ -20,7 +21,7 @@ from typing import Any
 
 from ..app.robot import load_robot_config
 from ..config import HwConfig
-from .common import EXIT_OK, bounded_float, parse_seed
+from .common import EXIT_OK, add_plant_option, bounded_float, parse_seed, with_plant
 
 SIM_EPILOG = """\
 faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC,
@@ -68,6 +69,7 @@ def add_parser(sub: Any) -> None:
         help="override can.interface (virtual only reaches buses in this process)",
     )
     p.add_argument("--channel", metavar="CH", help="override can.channel (e.g. vcan0)")
+    add_plant_option(p)
     p.add_argument(
         "--lockstep",
         action="store_true",
@@ -109,6 +111,18 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+def _plant_text(cfg: HwConfig, robot: Any) -> str:
+    """Which plant backend (sim.plant) and how it integrates."""
+    sim = cfg.sim
+    if sim.plant == "mujoco":
+        ff = sim.floor_friction
+        return (
+            f"mujoco 3-D (ball on a free joint, body on a ball joint; RK4 "
+            f"{robot.plant.substep_s * 1e3:g} ms; floor friction {ff[0]:g}/{ff[1]:g} m/{ff[2]:g} m)"
+        )
+    return f"planar, both planes of Eq. 1 (RK4 {robot.plant.substep_s * 1e3:g} ms)"
+
+
 def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
     """The banner: what is simulated, on which bus, in which mode, with which faults."""
     from ..sim.faults import format_fault
@@ -118,7 +132,8 @@ def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
     h_ms = robot.plant.substep_s * 1e3
     mode = "lockstep (one control period per SYNC)" if robot.lockstep else "real time"
     friction = (
-        f"stick–slip Coulomb D_c {m.d_coulomb_nm:g} N·m + viscous D_v {m.d_viscous_nms:g} N·m·s"
+        f"{'stick–slip' if sim.plant == 'planar' else 'constraint (MuJoCo frictionloss)'} "
+        f"Coulomb D_c {m.d_coulomb_nm:g} N·m + viscous D_v {m.d_viscous_nms:g} N·m·s"
         if sim.friction
         else "off"
     )
@@ -127,9 +142,9 @@ def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
     lines = [
         f"ballbot-rt sim: IMU (node {nodes['imu']}), drive_x (node {nodes['drive_x']}), "
         f"drive_y (node {nodes['drive_y']}) on {bus_text}",
-        f"  mode {mode}; control {cfg.control.rate_hz:g} Hz, RK4 sub-step {h_ms:g} ms "
-        f"({sim.substeps} per period); time starts with the first SYNC",
-        f"  plant: both planes of Eq. 1 ({scales}); friction {friction}; "
+        f"  mode {mode}; control {cfg.control.rate_hz:g} Hz, sub-step {h_ms:g} ms; "
+        "time starts with the first SYNC",
+        f"  plant: {_plant_text(cfg, robot)} ({scales}); friction {friction}; "
         f"falls past {sim.fall_tilt_deg:g}°; initial tilt "
         f"({sim.initial_tilt_deg[0]:g}°, {sim.initial_tilt_deg[1]:g}°)",
         f"  drives: {cfg.limits.torque_per_amp_nm:g} N·m/A, ±{cfg.limits.max_current_a:g} A, "
@@ -157,7 +172,7 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
     from ..sim.faults import check_fault_targets, faults_from_config, parse_fault
     from ..sim.nodes import SimulatedRobot
 
-    cfg = load_robot_config(args.hw)
+    cfg = with_plant(load_robot_config(args.hw), args.plant)
     faults = [parse_fault(text, cfg) for text in args.fault]
     codec = Codec.from_config(cfg)
     check_fault_targets((*faults_from_config(cfg), *faults), codec)  # all before the bus

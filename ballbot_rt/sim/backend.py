@@ -13,7 +13,8 @@ plant only through :class:`PlantBackend`, so the same node layer serves every pl
 * ``world_position_m``: where the ball is on the floor, world frame (the truth the run's
   ``summary.json`` ``sim_truth`` reports).
 
-:func:`make_plant` builds the backend the config names.
+:func:`make_plant` builds the backend the config names (``sim.plant``: ``planar`` =
+:class:`~.plant.Plant`, ``mujoco`` = :class:`~.mujoco_plant.MujocoPlant`).
 """
 
 from __future__ import annotations
@@ -82,5 +83,10 @@ class PlantBackend(Protocol):
 
 
 def make_plant(cfg: HwConfig) -> PlantBackend:
-    """The plant backend of ``cfg`` (today the planar model of Eq. 1 per plane)."""
+    """The plant backend ``cfg.sim.plant`` names: planar (Eq. 1 per plane) or mujoco (3-D)."""
+    if cfg.sim.plant == "mujoco":
+        # Imported here: only a MuJoCo run pays for importing mujoco (§8.1).
+        from .mujoco_plant import MujocoPlant
+
+        return MujocoPlant.from_config(cfg)
     return Plant.from_config(cfg)

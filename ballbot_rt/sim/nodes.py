@@ -3,8 +3,9 @@
 Protocol (docs/ARCHITECTURE.md, hw_config/ballbot.dbc). Per SYNC from the controller
 (valid CRC and Sender, else ignored) the robot
 
-1. advances the plant to the SYNC instant (lockstep: exactly one control period,
-   ``cfg.sim.substeps`` sub-steps; real time: to the wall-clock time since the first SYNC);
+1. advances the plant to the SYNC instant (lockstep: exactly one control period, the
+   plant's sub-steps — ``sim.substeps`` planar, ``sim.mujoco_substeps`` MuJoCo; real
+   time: to the wall-clock time since the first SYNC);
 2. runs the drives' checks (watchdog, fall, injected drive faults);
 3. answers ``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_X_STATUS``, ``DRIVE_Y_STATUS``, each
    echoing the SYNC counter with its node's Sender id and a valid E2E CRC;
@@ -182,7 +183,9 @@ class SimulatedRobot:
                 arbitration_id=mc.frame_id, is_extended_id=False, data=bytes(mc.dlc)
             )
         self._period_s = cfg.control.period_s
-        self._substeps = cfg.sim.substeps
+        # Plant steps per control period: the plant's own step (planar: sim.substeps,
+        # MuJoCo: sim.mujoco_substeps per period).
+        self._substeps = max(1, round(cfg.control.period_s / self.plant.substep_s))
         self._cpr = cfg.drive.encoder_counts_per_rev
         self._watchdog_s = cfg.drive.watchdog_s
         self._hb_period_s = cfg.can.heartbeat_period_s

@@ -4,7 +4,9 @@
     .venv/bin/python tools/bench_can.py sim        # simulator µs per control period
     .venv/bin/python tools/bench_can.py bus        # python-can virtual bus µs per frame
     .venv/bin/python tools/bench_can.py lockstep   # lockstep cycles/s, minimal controller
-    .venv/bin/python tools/bench_sim.py            # the three alone
+    .venv/bin/python tools/bench_sim.py            # the four alone
+    .venv/bin/python tools/bench_sim.py sim run --plant mujoco   # the MuJoCo plant; the
+                                                   # lockstep 1m_diag's real-time factor
 
 Every figure is the best of several short runs (other processes on a shared machine only
 ever add time).
@@ -19,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -27,8 +30,9 @@ import can
 from ballbot_rt.config import HwConfig, load_config
 from ballbot_rt.protocol.codec import Codec
 from ballbot_rt.protocol.schedule import cycle_counter
+from ballbot_rt.sim.backend import make_plant
 from ballbot_rt.sim.nodes import SimulatedRobot
-from ballbot_rt.sim.plant import Plant
+from ballbot_rt.sim.plant import ImuSample
 
 K_TEST = (21.2, 1316.0, 26.7, 567.0)  # the closed-loop test's state feedback [N·m/rad…]
 _channels = iter(range(1_000_000))
@@ -67,17 +71,40 @@ BACKENDS = ("python-can", "open_bus")
 
 def bench_sim(args: argparse.Namespace) -> None:
     cfg: HwConfig = args.cfg
-    n_sub = cfg.sim.substeps
     kt = cfg.limits.torque_per_amp_nm
-    print(f"\n## simulator: µs per control period ({n_sub} RK4 sub-steps, both planes)\n")
+    mujoco = cfg.sim.plant == "mujoco"
+    n_sub = cfg.sim.mujoco_substeps if mujoco else cfg.sim.substeps
+    what = "MuJoCo 3-D plant" if mujoco else "both planes"
+    print(f"\n## simulator: µs per control period ({n_sub} RK4 sub-steps, {what})\n")
 
-    def closed_loop_plant(tilt_deg: float, friction: bool) -> Plant:
+    def closed_loop_plant(tilt_deg: float, friction: bool) -> Any:
         import dataclasses
 
         sim = dataclasses.replace(cfg.sim, friction=friction, initial_tilt_deg=[tilt_deg] * 2)
-        return Plant.from_config(dataclasses.replace(cfg, sim=sim))
+        return make_plant(dataclasses.replace(cfg, sim=sim))
 
-    def physics(pl: Plant) -> Callable[[int], None]:
+    def physics_backend(pl: Any) -> Callable[[int], None]:
+        """State feedback through the node layer's interface (PlantBackend)."""
+        imu = ImuSample()
+
+        def run(n: int) -> None:
+            for _ in range(n):
+                pl.imu_truth(imu)
+                for axis, phi, dphi in (
+                    (0, imu.pitch_rad, imu.pitch_rate_radps),
+                    (1, imu.roll_rad, imu.roll_rate_radps),
+                ):
+                    tau = K_TEST[0] * pl.encoder_angle_rad(axis) + K_TEST[1] * phi
+                    tau += K_TEST[2] * pl.encoder_rate_radps(axis) + K_TEST[3] * dphi
+                    pl.set_current(axis, tau / kt)
+                pl.advance(n_sub)
+
+        return run
+
+    def physics(pl: Any) -> Callable[[int], None]:
+        if mujoco:
+            return physics_backend(pl)
+
         def run(n: int) -> None:
             planes = pl.planes
             for _ in range(n):
@@ -291,10 +318,49 @@ def bench_lockstep(args: argparse.Namespace) -> None:
     )
 
 
+# --- the real lockstep run ------------------------------------------------------------------
+
+
+def bench_run(args: argparse.Namespace) -> None:
+    """`ballbot-rt run --plan plans/1m_diag.npz --sim --lockstep` in-process: its
+    summary.json real_time_factor (controller + simulator + can.log writer), best of 3."""
+    import tempfile
+
+    from ballbot_rt.app.session import SessionOptions, run_session
+    from ballbot_rt.planner.planfile import load_plan
+    from ballbot_rt.runtime.loop import RunSpec
+
+    cfg: HwConfig = args.cfg
+    plan = load_plan(
+        Path(__file__).resolve().parent.parent / "plans" / "1m_diag.npz",
+        rate_hz=cfg.control.rate_hz,
+        limits=cfg.limits,
+    )
+    print(f"\n## lockstep 1m_diag, plant {cfg.sim.plant}: real-time factor (best of 3)\n")
+    best = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(3):
+            opts = SessionOptions(
+                cfg=cfg,
+                spec=RunSpec(plan=plan, lockstep=True),
+                mode="run",
+                sim=True,
+                log_dir=Path(tmp),
+                run_name=f"bench{i}",
+                install_signal_handlers=False,
+            )
+            res = run_session(opts)
+            rtf = res.summary["real_time_factor"] or 0.0
+            print(f"run {i}: {rtf:.1f}× real time ({res.summary['cycles']} cycles)")
+            best = max(best, rtf)
+    print(f"best {best:.1f}× real time ({1e6 / cfg.control.rate_hz / best:.0f} µs per cycle)")
+
+
 SIM_SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {
     "sim": bench_sim,
     "bus": bench_bus,
     "lockstep": bench_lockstep,
+    "run": bench_run,
 }
 
 
@@ -305,11 +371,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--config", default=None, help="hw_config YAML (default: ballbot.yaml)")
     parser.add_argument("--repeat", type=int, default=200, help="timing runs (÷10, 5..30)")
+    parser.add_argument(
+        "--plant", choices=("planar", "mujoco"), help="simulator plant (default sim.plant)"
+    )
     args = parser.parse_args(argv)
     unknown = [s for s in args.sections if s not in SIM_SECTIONS]
     if unknown:
         parser.error(f"unknown section {unknown[0]!r} (choose from {', '.join(SIM_SECTIONS)})")
     args.cfg = load_config(args.config)
+    if args.plant is not None:
+        import dataclasses
+
+        sim = dataclasses.replace(args.cfg.sim, plant=args.plant)
+        args.cfg = dataclasses.replace(args.cfg, sim=sim)
     _CFG[:] = [args.cfg]
     print(f"python {platform.python_version()} on {platform.machine()}, {platform.platform()}")
     for name in args.sections or list(SIM_SECTIONS):

@@ -244,9 +244,8 @@ class MujocoPlant:
         # The joint's rotation over the step, Δq = q_oldᶜ ⊗ q_new, as a rotation vector in
         # body axes: exact for a rotation about a fixed axis (the planar case), second
         # order in the step otherwise.
-        q = self._qpos
-        bw, bx, by, bz = q[3], q[4], q[5], q[6]
-        jw, jx, jy, jz = q[7], q[8], q[9], q[10]
+        # One tolist() instead of numpy scalars: float arithmetic on np.float64 is slow.
+        _, _, _, bw, bx, by, bz, jw, jx, jy, jz = self._qpos.tolist()
         ow, ox, oy, oz = self._jq
         dw = ow * jw + ox * jx + oy * jy + oz * jz
         dx = ow * jx - ox * jw - oy * jz + oz * jy
@@ -272,8 +271,7 @@ class MujocoPlant:
         ω_body = R_jᵀ ω_ball + ω_joint (body axes), so the torque's generalised force is
         τ on the joint dofs (written by the caller) and R_j τ on the ball's (ball axes).
         """
-        q = self._qpos
-        w, x, y, z = q[7], q[8], q[9], q[10]
+        w, x, y, z = self._qpos[7:11].tolist()
         qf = self._qfrc
         qf[3] = (1 - 2 * (y * y + z * z)) * tx + 2 * (x * y - w * z) * ty + 2 * (x * z + w * y) * tz
         qf[4] = 2 * (x * y + w * z) * tx + (1 - 2 * (x * x + z * z)) * ty + 2 * (y * z - w * x) * tz
@@ -289,9 +287,7 @@ class MujocoPlant:
 
     def body_quat(self) -> tuple[float, float, float, float]:
         """The body's attitude in the world, quaternion (w, x, y, z) = ball ⊗ joint."""
-        q = self._qpos
-        bw, bx, by, bz = q[3], q[4], q[5], q[6]
-        jw, jx, jy, jz = q[7], q[8], q[9], q[10]
+        _, _, _, bw, bx, by, bz, jw, jx, jy, jz = self._qpos.tolist()
         return (
             bw * jw - bx * jx - by * jy - bz * jz,
             bw * jx + bx * jw + by * jz - bz * jy,
@@ -316,9 +312,8 @@ class MujocoPlant:
 
     def body_rates_radps(self) -> tuple[float, float, float]:
         """Body angular velocity in body axes (ω_x, ω_y, ω_z) [rad/s] (the gyro's truth)."""
-        q = self._qpos
-        v = self._qvel
-        w, x, y, z = q[7], q[8], q[9], q[10]
+        w, x, y, z = self._qpos[7:11].tolist()
+        v = self._qvel.tolist()
         ax, ay, az = v[3], v[4], v[5]  # ball angular velocity, ball axes
         # R_jᵀ ω_ball + ω_joint
         return (
@@ -349,10 +344,10 @@ class MujocoPlant:
         """Rate of :meth:`encoder_angle_rad` [rad/s]."""
         v = self._qvel
         if axis == 0:
-            return -v[7]
+            return -float(v[7])
         if axis == 1:
-            return v[6]
-        return v[8]
+            return float(v[6])
+        return float(v[8])
 
     def imu_truth(self, out: ImuSample) -> None:
         """ZYX attitude (pitch = φ_x, roll = φ_y) and body gyro rates about +y, −x, +z."""

@@ -67,7 +67,9 @@ def test_open_loop_pulses_match_the_planar_plant(hw: HwConfig, axis: int, fricti
         mj.imu_truth(b)
         p, q = planar.world_position_m(), mj.world_position_m()
         worst["pos"] = max(worst["pos"], abs(p[0] - x0[0] - q[0]), abs(p[1] - x0[1] - q[1]))
-        worst["tilt"] = max(worst["tilt"], abs(a.pitch_rad - b.pitch_rad), abs(a.roll_rad - b.roll_rad))
+        worst["tilt"] = max(
+            worst["tilt"], abs(a.pitch_rad - b.pitch_rad), abs(a.roll_rad - b.roll_rad)
+        )
         worst["rate"] = max(
             worst["rate"],
             abs(a.pitch_rate_radps - b.pitch_rate_radps),

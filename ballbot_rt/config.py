@@ -47,7 +47,7 @@ MAX_YAML_NODES = 20_000  # nodes after alias expansion (the schema has ~150)
 MAX_SAFETY_WINDOW_MS = 100.0
 MAX_HEARTBEAT_TIMEOUT_MS = 1000.0  # a node silent this long is gone
 MAX_DRIVE_WATCHDOG_MS = 100.0  # the drives coast at most this long without commands
-PLANT_BACKENDS = ("planar", "mujoco")  # sim.plant: the simulator's physics (DESIGN.md §8.1)
+PLANT_BACKENDS = ("planar", "mujoco")  # sim.plant (docs/DESIGN.md §8.1)
 
 
 def _f(*, default: Any = dataclasses.MISSING, **bounds: Any) -> Any:

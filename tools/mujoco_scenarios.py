@@ -34,6 +34,7 @@ from ballbot_rt.runtime.loop import RunSpec  # noqa: E402
 from ballbot_rt.runtime.telemetry import load_telemetry  # noqa: E402
 
 _robots: list[Any] = []  # the simulated robot of each run (for the plant's final yaw)
+_yaw_deg: dict[str, float] = {}  # run dir → the plant's final yaw [°] (planar: 0)
 
 
 class _KeptRobot(nodes_module.SimulatedRobot):  # type: ignore[misc,name-defined]
@@ -69,7 +70,10 @@ def run(
         run_name=name,
         install_signal_handlers=False,
     )
-    return run_session(opts)
+    res = run_session(opts)
+    plant = _robots[-1].plant
+    _yaw_deg[str(res.run_dir)] = math.degrees(plant.yaw_rad()) if hasattr(plant, "yaw_rad") else 0.0
+    return res
 
 
 def row(name: str, res: SessionResult, goal: tuple[float, float] | None, note: str = "") -> dict:
@@ -77,8 +81,7 @@ def row(name: str, res: SessionResult, goal: tuple[float, float] | None, note: s
     s = res.summary
     truth = s["sim_truth"]["position_m"]
     gx, gy = goal if goal is not None else (0.0, 0.0)
-    plant = _robots[-1].plant if _robots else None
-    yaw = math.degrees(plant.yaw_rad()) if hasattr(plant, "yaw_rad") else 0.0
+    yaw = _yaw_deg[str(res.run_dir)]
     return {
         "scenario": name,
         "end": f"{s['end']}/{s['final_state']}",
@@ -181,9 +184,10 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row(f"1m_diag mass/inertia ×{scale} mujoco", r, diag_goal))
             rows[-1]["ok"] &= rows[-1]["truth_mm"] <= 30.0 and rows[-1]["track_mm"] <= 30.0
     print(
-        "| scenario | end | final mm | max track mm | truth vs goal mm | max tilt ° | RTF | note |"
+        "| scenario | end | final mm | max track mm | truth vs goal mm | max tilt ° | "
+        "final yaw ° | RTF | note |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for x in rows:
         print(
             f"| {x['scenario']} | {x['end']} | {x['final_mm']:.2f} | {x['track_mm']:.2f} | "

@@ -103,6 +103,8 @@ def _write_plan(plan: Plan, path: Path, **meta_changes) -> Path:
         (["run", "--plan", str(PLAN), "--sim", "--fault", "stall@1:us=3"], "stall"),
         (["run", "--plan", str(PLAN), "--fault", "drop@1"], "add --sim"),
         (["run", "--plan", str(PLAN), "--sim", "--channel", "can0"], "--sim uses"),
+        (["run", "--plan", str(PLAN), "--plant", "mujoco"], "use it with --sim"),
+        (["run", "--plan", str(PLAN), "--sim", "--plant", "ode"], "--plant"),
         (["run", "--plan", str(PLAN), "--hw", "missing.yaml", "--sim"], "missing.yaml"),
         (["balance", "--duration", "0", "--sim"], "--duration"),
         (["report", "/nonexistent/run"], "not a run directory"),

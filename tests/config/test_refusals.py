@@ -90,6 +90,27 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
         sub("initial_tilt_deg: [0.0, 0.0]", "initial_tilt_deg: [1000.0, 0.0]"),
         "sim.initial_tilt_deg[0]",
     ),
+    "unknown plant backend": (sub("plant: planar", "plant: bullet"), "sim.plant"),
+    "floor friction of 2 numbers": (
+        sub("floor_friction: [1.0, 0.01, 0.0]", "floor_friction: [1.0, 0.01]"),
+        "sim.floor_friction",
+    ),
+    "no sliding friction": (
+        sub("floor_friction: [1.0, 0.01, 0.0]", "floor_friction: [0.0, 0.01, 0.0]"),
+        "sim.floor_friction",
+    ),
+    "negative contact time constant": (
+        sub("contact_solref: [0.001, 1.0]", "contact_solref: [-0.001, 1.0]"),
+        "sim.contact_solref[0]",
+    ),
+    "contact impedance d_min above d_max": (
+        sub("contact_solimp: [0.99, 0.999, 0.0001]", "contact_solimp: [0.999, 0.99, 0.0001]"),
+        "sim.contact_solimp",
+    ),
+    "zero MuJoCo steps per period": (
+        sub("mujoco_substeps: 1 ", "mujoco_substeps: 0 "),
+        "sim.mujoco_substeps",
+    ),
     "infinite fault argument": (
         sub("faults: []", "faults: [{kind: push, args: {torque: .inf}}]"),
         "sim.faults[0].args.torque",

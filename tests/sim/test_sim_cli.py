@@ -56,6 +56,16 @@ def test_duration_and_lockstep_banner(capsys):
     out = capsys.readouterr().out
     assert "mode lockstep (one control period per SYNC)" in out
     assert "seed 9" in out and "faults: none" in out and "stopped:" in out
+    assert "plant: planar, both planes of Eq. 1" in out
+
+
+def test_plant_option_chooses_mujoco_and_the_banner_says_so(capsys):
+    pytest.importorskip("mujoco")
+    args = ["--interface", "virtual", "--channel", "cli-3", "--lockstep", "--duration", "0.2"]
+    assert main(["sim", *args, "--plant", "mujoco"]) == 0
+    out = capsys.readouterr().out
+    assert "plant: mujoco 3-D (ball on a free joint, body on a ball joint; RK4 2 ms" in out
+    assert "constraint (MuJoCo frictionloss) Coulomb D_c 4.39 N·m" in out
 
 
 @pytest.mark.parametrize(

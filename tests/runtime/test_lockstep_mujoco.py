@@ -1,9 +1,9 @@
 """The must-show runs on the MuJoCo plant (docs/DESIGN.md §8): controller + simulator in
 lockstep, committed hw_config (friction, IMU noise, quantisation), ``sim.plant: mujoco``.
 
-The longer scenarios (60 s station keeping, pushes, ±20 % mass/inertia, the arc) are in
+The longer scenarios (60 s station keeping, pushes on both axes, the arc) are in
 ``tools/mujoco_scenarios.py``; here the 1 m diagonal, its reproduction and the planar run
-it must agree with, and one push.
+it must agree with, one push and ±20 % mass/inertia.
 """
 
 from __future__ import annotations
@@ -72,3 +72,16 @@ def test_a_30_nm_push_is_recovered_on_mujoco(mj: HwConfig, tmp_path) -> None:
     assert res.exit_code == 0, s["fault"]
     assert s["max_tilt_deg"] > 0.5  # the push really tilted it
     assert np.linalg.norm(truth_xy(res, mj)) <= 0.03
+
+
+@pytest.mark.parametrize("scale", [1.2, 0.8], ids=["plus20%", "minus20%"])
+def test_mass_inertia_mismatch_on_mujoco(
+    mj: HwConfig, plan_1m: Plan, tmp_path, scale: float
+) -> None:
+    """The 3-D plant ±20 % heavier/more inert than the controller believes: within 3 cm."""
+    cfg = tweak(mj, sim={"mass_scale": scale, "inertia_scale": scale})
+    res = session(cfg, tmp_path, plan=plan_1m)
+    s = res.summary
+    assert res.exit_code == 0, s["fault"]
+    assert s["max_tracking_error_m"] <= 0.03
+    assert np.linalg.norm(truth_xy(res, cfg) - plan_1m.pos[-1]) <= 0.03

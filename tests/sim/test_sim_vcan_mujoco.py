@@ -27,8 +27,16 @@ pytestmark = [*VCAN_MARKS, pytest.mark.slow]
 
 
 def test_mujoco_simulator_process_balances_over_vcan_in_lockstep(hw: HwConfig, codec):
-    pytest.importorskip("mujoco")
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    # In a child first: the mujoco wheels need AVX, and an emulated CPU without it would
+    # kill the process (SIGILL) — say so instead of "no answer" from a dead simulator.
+    probe = subprocess.run(
+        [sys.executable, "-c", "import mujoco; mujoco.MjModel.from_xml_string('<mujoco/>')"],
+        capture_output=True,
+        text=True,
+    )
+    assert probe.returncode == 0, f"mujoco does not run here (exit {probe.returncode}; the "
+    f"x86-64 wheels need AVX): {probe.stderr.strip()[-300:]}"
     argv = [sys.executable, "-m", "ballbot_rt.cli.rt", "sim", "--interface", "socketcan"]
     argv += ["--channel", VCAN, "--lockstep", "--plant", "mujoco"]
     proc = subprocess.Popen(

@@ -1,7 +1,7 @@
 # CMU ballbot on two ODrive boards (CANSimple, firmware 0.6.11) — hardware configuration
 # (SI units unless the key names another unit). Same robot as ballbot.yaml; the drives
 # speak ODrive CANSimple (hw_config/odrive.dbc), the IMU the project's protocol.
-# Bring-up: README "ODrive robot". docs/DESIGN.md §9.3.
+# Bring-up: README "An ODrive robot". docs/DESIGN.md §9.3.
 # Loaded and validated by ballbot_rt.config.load_config: unknown/missing keys are errors.
 
 model:                      # Table I of the paper
@@ -11,10 +11,10 @@ model:                      # Table I of the paper
   l_com_m: 0.69
   i_body_kgm2: 37.1873
   i_ball_kgm2: 0.0174
-  i_body_yaw_kgm2: 2.0      # not in Table I: body inertia about its long axis (estimate, §8)
   d_coulomb_nm: 4.39        # Coulomb friction torque, ball–body joint
   d_viscous_nms: 0.1772     # viscous friction, N·m·s/rad
   g_mps2: 9.81
+  i_body_yaw_kgm2: 2.0      # not in Table I: body inertia about its long axis (estimate, §8)
 
 limits:
   max_tilt_deg: 5.0         # the planner keeps |φ| below this
@@ -147,3 +147,11 @@ sim:
   fall_tilt_deg: 30.0
   initial_tilt_deg: [0.0, 0.0]
   faults: []
+  # Plant backend (docs/DESIGN.md §8.1): planar = Eq. 1 per plane (sim/plant.py);
+  # mujoco = one rigid body on a ball in 3-D (sim/mujoco_plant.py). --plant overrides it.
+  plant: planar
+  # --- MuJoCo plant only (docs/DESIGN.md §8.3 says why each value) ---
+  mujoco_substeps: 1                     # RK4 steps per control period (1 = 2 ms)
+  floor_friction: [1.0, 0.01, 0.0]       # ball–floor: sliding, torsional [m], rolling [m]
+  contact_solref: [0.001, 1.0]           # contact time constant [s] (≥ 2 steps), damping ratio
+  contact_solimp: [0.99, 0.999, 0.0001]  # impedance d_min, d_max, width [m]: ball sinks ≈ 2 µm

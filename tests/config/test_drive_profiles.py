@@ -76,3 +76,15 @@ def test_a_collision_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert len(lines) == 1 and lines[0].startswith("error: ")
     assert "0x181" in lines[0] and "IMU_ANGLES" in lines[0] and "drive x Heartbeat" in lines[0]
     assert not (tmp_path / "runs").exists()
+
+
+def test_odrive_yaml_is_the_same_robot_as_ballbot_yaml() -> None:
+    """odrive.yaml differs from ballbot.yaml only in its drives section (kept in sync)."""
+    from ballbot_rt.config import config_to_dict
+
+    a = config_to_dict(load_config(REPO / "hw_config" / "ballbot.yaml"))
+    b = config_to_dict(load_config(REPO / "hw_config" / "odrive.yaml"))
+    for d in (a, b):
+        d.pop("drives")
+        d.pop("source")
+    assert a == b

@@ -108,6 +108,7 @@ class ControlConfig:
     friction_comp_nm: float = _f(default=0.0, ge=0.0, le=100.0)
     friction_comp_speed_radps: float = _f(default=0.05, gt=0.0, le=10.0)
     friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
+    friction_comp_filter_hz: float = _f(default=0.0, ge=0.0, le=1000.0)
 
     @property
     def period_s(self) -> float:

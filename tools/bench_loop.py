@@ -16,6 +16,10 @@
    (``ballbot_rt.protocol.inproc.InProcessBus``, python-can's virtual bus without its
    per-receiver deepcopy).
 4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
+5. SYNC → command time p50/p99 (collect + compute: SYNC sent → both commands sent) at
+   500 Hz, the time by which a real drive's command lags the samples it was computed
+   from — the default of ``sim.command_delay_s`` (docs/DESIGN.md §4.7). ``--latency``
+   runs only this section.
 """
 
 from __future__ import annotations
@@ -76,6 +80,14 @@ def compute_at(
     a = res.telemetry.arrays()
     bal = a["state"] >= 2
     return res, a["compute_ns"][bal] / 1e3, a["lateness_ns"][bal] / 1e3, a["collect_ns"][bal] / 1e3
+
+
+def sync_to_command(seconds: float, rt: rtsetup.RtOptions | None, log_dir: Path) -> None:
+    """Section 5: SYNC sent → commands sent, per cycle, both simulator placements."""
+    print("\n## SYNC → command (collect + compute), 500 Hz, in-process bus")
+    for inline, title in ((True, "simulator inline"), (False, "simulator on its own thread")):
+        _res, comp, _late, coll = compute_at(500.0, seconds, rt, log_dir, inline=inline)
+        print(f"   {title:<28} {pct(comp + coll)}")
 
 
 def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str, np.ndarray]:
@@ -157,10 +169,15 @@ def main() -> int:
     )
     ap.add_argument("--seconds", type=float, default=5.0, help="real-time run length per rate")
     ap.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO")
+    ap.add_argument("--latency", action="store_true", help="only the SYNC → command section")
     args = ap.parse_args()
     rt = None if args.no_rt else rtsetup.RtOptions(priority=50, lock_memory=False, gc_freeze=True)
     print(f"# bench_loop  (python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.2f})")  # fmt: skip
+    if args.latency:
+        with tempfile.TemporaryDirectory() as tmp:
+            sync_to_command(args.seconds, rt, Path(tmp))
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         log_dir = Path(tmp)
         comp500 = None
@@ -205,6 +222,7 @@ def main() -> int:
         print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; target ≥ 20×)")
         print(f"   in-process bus send: {100 * bus_share:4.1f} % of the wall time "
               f"({sends} sends, one frame copy per receiving handle)")  # fmt: skip
+        sync_to_command(args.seconds, rt, log_dir)
     cfg = load_config()
     bl = bus_load(Codec.from_config(cfg), cfg)
     print("\n## bus load per cycle (classic CAN, 11-bit ids)")

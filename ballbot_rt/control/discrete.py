@@ -26,7 +26,8 @@ class DiscretePlant:
     """x_{k+1} = A x_k + B u_k, y_k = C x_k with y = [θ, φ, θ̇, φ̇] and u the commanded τ.
 
     State: the four physical states, the drive's torque (if ``current_lag_s`` > 0), then the
-    delay line (oldest command first).
+    delay line (oldest command first). ``delay_s`` is the command delay [s]; the delay line
+    holds ``delay_cycles`` = ⌈delay_s / T⌉ commands.
     """
 
     A: np.ndarray
@@ -35,6 +36,7 @@ class DiscretePlant:
     dt_s: float
     delay_cycles: int
     current_lag_s: float
+    delay_s: float = math.nan  # NaN only for a hand-built plant
 
     @property
     def n(self) -> int:
@@ -47,13 +49,40 @@ def discrete_plant(
     rate_hz: float,
     *,
     delay_cycles: int = 1,
+    delay_s: float | None = None,
     current_lag_s: float = 0.0,
     with_viscous: bool = True,
 ) -> DiscretePlant:
-    """ZOH discretisation of ``model.linearize`` with a current lag and a command delay."""
-    if delay_cycles < 0:
-        raise ValueError("delay_cycles must be ≥ 0")
+    """ZOH discretisation of ``model.linearize`` with a current lag and a command delay.
+
+    The delay is ``delay_s`` [s] if given (any value ≥ 0), else ``delay_cycles`` periods.
+    A delay D = (m − 1) T + d, d ∈ (0, T], m = ⌈D/T⌉: over [t_k, t_k + d) the command of
+    cycle k − m still acts, from t_k + d on that of cycle k − m + 1, so (ZOH with input delay)
+
+        x[k+1] = A_d x[k] + B1 u[k−m] + B0 u[k−m+1],
+        B0 = ∫_0^{T−d} e^{As} ds B,   B1 = e^{A(T−d)} ∫_0^{d} e^{As} ds B.
+
+    For a whole number of cycles (d = T) B0 = 0 and B1 = ∫_0^T e^{As} ds B exactly: the
+    plain delay line of ``delay_cycles``.
+    """
     dt = 1.0 / rate_hz
+    if delay_s is None:
+        if delay_cycles < 0:
+            raise ValueError("delay_cycles must be ≥ 0")
+        m, frac = delay_cycles, dt  # whole cycles: d = T exactly (B0 = 0, B1 = B_d)
+        total_s = delay_cycles * dt
+    else:
+        if not (math.isfinite(delay_s) and delay_s >= 0.0):
+            raise ValueError(f"delay_s must be finite and ≥ 0, got {delay_s!r}")
+        # Within a ppb of a whole number of periods it *is* that number: d = T exactly.
+        cycles = delay_s * rate_hz
+        whole = round(cycles)
+        if abs(cycles - whole) <= 1e-9 * max(1.0, cycles):
+            m, frac = whole, dt
+        else:
+            m = math.ceil(cycles)
+            frac = delay_s - (m - 1) * dt
+        total_s = delay_s
     A, B = linearize(model, with_viscous=with_viscous)
     if current_lag_s > 0.0:
         # τ̇_act = (τ_cmd − τ_act)/T_lag: a first-order current loop.
@@ -66,27 +95,41 @@ def discrete_plant(
     else:
         Ac, Bc = A, B
     nc = Ac.shape[0]
-    # Exact ZOH: expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]].
-    big = np.zeros((nc + 1, nc + 1))
-    big[:nc, :nc] = Ac
-    big[:nc, nc:] = Bc
-    e = _expm(big * dt)
-    Ad, Bd = e[:nc, :nc], e[:nc, nc:]
-    d = delay_cycles
-    n = nc + d
+    Ad, Bd = _zoh(Ac, Bc, dt)
+    n = nc + m
     Af = np.zeros((n, n))
     Bf = np.zeros((n, 1))
     Af[:nc, :nc] = Ad
-    if d == 0:
+    if m == 0:
         Bf[:nc] = Bd
     else:
-        Af[:nc, nc : nc + 1] = Bd  # the oldest buffered command drives the plant
-        for i in range(d - 1):  # shift the delay line
+        if frac == dt:
+            B0 = np.zeros_like(Bd)
+            B1 = Bd
+        else:
+            E_rest, B0 = _zoh(Ac, Bc, dt - frac)  # e^{A(T−d)}, ∫_0^{T−d} e^{As} ds B
+            B1 = E_rest @ _zoh(Ac, Bc, frac)[1]
+        Af[:nc, nc : nc + 1] = B1  # the oldest buffered command acts first
+        if m == 1:
+            Bf[:nc] = B0  # … then the new one, from t_k + d
+        else:
+            Af[:nc, nc + 1 : nc + 2] = B0
+        for i in range(m - 1):  # shift the delay line
             Af[nc + i, nc + i + 1] = 1.0
         Bf[n - 1, 0] = 1.0  # the new command enters the newest slot
     C = np.zeros((4, n))
     C[:, :4] = np.eye(4)
-    return DiscretePlant(Af, Bf, C, dt, d, current_lag_s)
+    return DiscretePlant(Af, Bf, C, dt, m, current_lag_s, total_s)
+
+
+def _zoh(Ac: np.ndarray, Bc: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(e^{A t}, ∫_0^t e^{As} ds B) by one exponential: expm([[A, B], [0, 0]] t)."""
+    nc = Ac.shape[0]
+    big = np.zeros((nc + 1, nc + 1))
+    big[:nc, :nc] = Ac
+    big[:nc, nc:] = Bc
+    e = _expm(big * t_s)
+    return e[:nc, :nc], e[:nc, nc:]
 
 
 def _expm(m: np.ndarray) -> np.ndarray:

@@ -73,6 +73,7 @@ class ControlParams:
     friction_comp_speed_radps: float = 0.05  # v_s: above it the compensation is sgn(θ̇)
     # mutate: equivalent — from_config sets it; unused with the default friction_comp_nm = 0
     friction_comp_torque_nm: float = 1.0  # τ_s: near rest, ramp of sat(τ_fb/τ_s)
+    friction_comp_filter_hz: float = 0.0  # near rest: τ_fb low-passed at this cutoff, 0 = raw
 
     def __post_init__(self) -> None:
         for name in (
@@ -126,6 +127,7 @@ class ControlParams:
             friction_comp_nm=c.friction_comp_nm,
             friction_comp_speed_radps=c.friction_comp_speed_radps,
             friction_comp_torque_nm=c.friction_comp_torque_nm,
+            friction_comp_filter_hz=c.friction_comp_filter_hz,
         )
 
     def with_gains(self, balance: PidGains, tracking: PidGains) -> ControlParams:
@@ -144,6 +146,7 @@ class PlaneController:
 
     __slots__ = (
         "_di_max_a",
+        "_fc_alpha",
         "_fc_nm",
         "_ff",
         "_inv_fc_speed",
@@ -160,6 +163,7 @@ class PlaneController:
         "phi_c_saturated",
         "phi_d",
         "saturated",
+        "tau_fb_lp_nm",
         "tau_fb_nm",
         "tau_fc_nm",
         "tau_ff_nm",
@@ -182,6 +186,8 @@ class PlaneController:
         self._fc_nm = params.friction_comp_nm
         self._inv_fc_speed = 1.0 / params.friction_comp_speed_radps
         self._inv_fc_torque = 1.0 / params.friction_comp_torque_nm
+        f_hz = params.friction_comp_filter_hz
+        self._fc_alpha = 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 1.0
         self.reset()
 
     def reset(self, current_a: float = 0.0) -> None:
@@ -202,6 +208,7 @@ class PlaneController:
         self.tau_ff_nm = 0.0
         self.tau_fc_nm = 0.0
         self.tau_fb_nm = 0.0
+        self.tau_fb_lp_nm = 0.0
         self.saturated = False
         self.phi_c_saturated = False
         self.valid = True
@@ -238,7 +245,7 @@ class PlaneController:
             if w >= 1.0:
                 sigma = sgn_v
             else:
-                s_tau = self.tau_fb_nm * self._inv_fc_torque
+                s_tau = self.tau_fb_lp_nm * self._inv_fc_torque
                 # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
                 s_tau = 1.0 if s_tau > 1.0 else (-1.0 if s_tau < -1.0 else s_tau)
                 sigma = w * sgn_v + (1.0 - w) * s_tau
@@ -292,6 +299,8 @@ class PlaneController:
         self.tau_ff_nm = tau_ff_used
         self.tau_fc_nm = tau_fc
         self.tau_fb_nm = -u
+        a = self._fc_alpha
+        self.tau_fb_lp_nm = -u if a == 1.0 else self.tau_fb_lp_nm + a * (-u - self.tau_fb_lp_nm)
         self.tau_nm = current * kt
         self.current_a = current
         self.saturated = self.inner.saturated

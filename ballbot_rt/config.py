@@ -47,6 +47,10 @@ MAX_YAML_NODES = 20_000  # nodes after alias expansion (the schema has ~150)
 MAX_SAFETY_WINDOW_MS = 100.0
 MAX_HEARTBEAT_TIMEOUT_MS = 1000.0  # a node silent this long is gone
 MAX_DRIVE_WATCHDOG_MS = 100.0  # the drives coast at most this long without commands
+# SYNC → command time of the real loop (tools/bench_loop.py --latency, in-process bus:
+# p50 0.16 ms, p99 0.28 ms) rounded up to the simulator's 0.5 ms sub-step (hw_config/ballbot.yaml).
+DEFAULT_COMMAND_DELAY_S = 0.0005
+COMMAND_DELAY_CYCLE = "cycle"  # sim.command_delay_s: one full control period
 
 
 def _f(*, default: Any = dataclasses.MISSING, **bounds: Any) -> Any:
@@ -205,6 +209,11 @@ class SimConfig:
     # (x, y) body angles at start
     initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
     faults: list[FaultSpec] = _f(default=[])
+    # SYNC → command [s]: a number 0 ≤ d ≤ control period, or "cycle" (one full period).
+    # A simulated drive applies a command this long after the SYNC it answers (lockstep;
+    # real time: on arrival); the gain check uses the same delay (docs/DESIGN.md §4.7).
+    # Checked in _cross_check and read through HwConfig.command_delay_s.
+    command_delay_s: Any = _f(default=DEFAULT_COMMAND_DELAY_S)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -219,6 +228,11 @@ class HwConfig:
     drive: DriveConfig
     sim: SimConfig
     source: str = "<defaults>"  # file it was loaded from (not a YAML key)
+
+    @property
+    def command_delay_s(self) -> float:
+        """``sim.command_delay_s`` in seconds ("cycle": control.period_s); 0 ≤ d ≤ period."""
+        return resolve_command_delay_s(self.sim.command_delay_s, self.control.period_s, self.source)
 
     @property
     def dbc_path(self) -> Path:
@@ -462,6 +476,30 @@ def _cross_check(cfg: HwConfig) -> None:
         raise ConfigError(src, "can.heartbeat_period_s", "must be below safety.heartbeat_timeout_s")
     if cfg.drive.watchdog_s <= cfg.control.period_s:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
+    _ = cfg.command_delay_s  # a number in [0, period] or "cycle"
+
+
+def resolve_command_delay_s(value: Any, period_s: float, source: str = "<defaults>") -> float:
+    """``sim.command_delay_s`` → seconds: "cycle" is ``period_s``; a number must be in [0, period_s]."""
+    key = "sim.command_delay_s"
+    if value == COMMAND_DELAY_CYCLE:
+        return period_s
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(
+            source, key, f"expected a number of seconds or {COMMAND_DELAY_CYCLE!r}, got {_show(value)}"
+        )
+    d = float(value)
+    # A whole period written as a number (0.002 at 500 Hz) is that period, to the ppb.
+    if period_s < d <= period_s * (1.0 + 1e-9):
+        d = period_s
+    if not (math.isfinite(d) and 0.0 <= d <= period_s):
+        raise ConfigError(
+            source,
+            key,
+            f"expected 0 ≤ d ≤ the control period {period_s:g} s (or {COMMAND_DELAY_CYCLE!r}), "
+            f"got {_show(value)}",
+        )
+    return d
 
 
 def _looks_numeric(text: str) -> bool:

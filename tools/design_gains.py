@@ -4,8 +4,10 @@
 Designs the cascade gains with ``ballbot_rt.gains.design.design_lqr`` (discrete LQR at
 the configured rate on the delay- and current-lag-augmented plant, integral action on the
 ball angle, restricted to the PID structure and optimised over the nominal and the ±20 %
-mass/inertia plants), then prints for the designed *and* the committed YAML gains, at
-500 Hz and 1 kHz with the one-cycle command delay: the gains, the state-feedback
+mass/inertia plants; the design keeps the conservative one-cycle command delay, the bound
+for any robot), then prints for the designed *and* the committed YAML gains, at 500 Hz
+and 1 kHz, with the configured SYNC → command delay ``sim.command_delay_s`` (the margins
+the robot has) and with one full cycle (the bound): the gains, the state-feedback
 equivalent, closed-loop eigenvalues, gain margins (lower and upper), phase, delay and disk
 margins, and the worst spectral radius under ±20 % mass/inertia mismatch.
 
@@ -32,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ballbot_rt.cli.common import ArgumentParser, run_main
-from ballbot_rt.config import HwConfig, PidGains, load_config
+from ballbot_rt.config import HwConfig, PidGains, load_config, resolve_command_delay_s
 from ballbot_rt.control.laws import ControlParams
 from ballbot_rt.errors import ConfigError
 from ballbot_rt.fileio import atomic_path
@@ -81,17 +83,25 @@ def report_loop(label: str, cfg: HwConfig, params: ControlParams) -> None:
         f"   state feedback τ = {sf.k_theta:.4g} θ + {sf.k_phi:.4g} φ + {sf.k_dtheta:.4g} θ̇ "
         f"+ {sf.k_dphi:.4g} φ̇ + {sf.k_int:.4g} ∫θ   [N·m, rad, s]"
     )
-    for rate in RATES_HZ:
+    for rate, delay_s, what in (
+        (rate, delay_s, what)
+        for rate in RATES_HZ
+        for delay_s, what in (
+            (resolve_command_delay_s(cfg.sim.command_delay_s, 1.0 / rate), "sim.command_delay_s"),
+            (1.0 / rate, "one cycle"),
+        )
+    ):
         p = dataclasses.replace(params, rate_hz=rate)
         rep = design.evaluate_loop(
-            p, cfg.model, delay_cycles=1, current_lag_s=cfg.drive.current_lag_s
+            p, cfg.model, delay_s=delay_s, current_lag_s=cfg.drive.current_lag_s
         )
         m = rep.margins
         slow = rep.s_plane_eigenvalues
         slow = slow[np.abs(slow) < 100.0]
         eig = ", ".join(f"{z.real:.3f}{z.imag:+.3f}j" for z in slow)
         print(
-            f"   -- {rate:.0f} Hz, one-cycle delay, current lag {cfg.drive.current_lag_s * 1e3:g} ms"
+            f"   -- {rate:.0f} Hz, command delay {delay_s * 1e3:g} ms ({what}), current lag "
+            f"{cfg.drive.current_lag_s * 1e3:g} ms"
         )
         print(
             f"      stable {m.stable} (spectral radius {m.spectral_radius:.6f}); "

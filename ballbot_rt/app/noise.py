@@ -73,9 +73,11 @@ def balance_noise(cfg: HwConfig, seconds: float, log_dir: Path) -> BalanceNoise:
     noise = tuple(current_noise_rms_a(cur[:, i], rate) for i in range(2))
     about = tuple(float(np.std(cur[:, i])) for i in range(2))
     pos = a["pos"][sel]
-    robot = res.robot
     r_ball = cfg.model.r_ball_m
-    final = math.hypot(*(pl.position_m(r_ball) for pl in robot.plant.planes))
+    # The ball starts at r (θ₀ + φ₀) with θ₀ = 0 (the plant's initial pose, sim.initial_tilt_deg).
+    start = [r_ball * math.radians(v) for v in cfg.sim.initial_tilt_deg]
+    planes = res.robot.plant.planes
+    final = math.hypot(*(pl.position_m(r_ball) - s for pl, s in zip(planes, start, strict=True)))
     return BalanceNoise(
         noise_rms_a=(noise[0], noise[1]),
         rms_about_mean_a=(about[0], about[1]),

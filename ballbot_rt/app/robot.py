@@ -4,8 +4,8 @@
 ranges, cross-field bounds). A config is only accepted for a run or a plan when it also
 fits the robot it describes, which needs the layers above the config: its DBC (the
 worst-case bus load of the cyclic schedule at the configured rate and bitrate, ≤ 70 %)
-and its control laws (the discrete closed loop of the design model with the one-cycle
-delay and the drive's current lag, stable). ``ballbot-plan`` and ``ballbot-rt`` both call
+and its control laws (the discrete closed loop of the design model with the configured
+SYNC → command delay ``sim.command_delay_s`` and the drive's current lag, stable). ``ballbot-plan`` and ``ballbot-rt`` both call
 :func:`load_robot_config`, so they refuse the same files with the same line.
 """
 
@@ -82,11 +82,12 @@ def check_bus_load(cfg: HwConfig) -> None:
 
 
 def check_closed_loop(cfg: HwConfig) -> None:
-    """The design model's discrete closed loop (one-cycle delay, drive lag) must be stable."""
+    """The design model's discrete closed loop (command delay, drive lag) must be stable."""
     rate = cfg.control.rate_hz
+    delay_s = cfg.command_delay_s
     with np.errstate(all="ignore"):
         plant = discrete_plant(
-            cfg.model, rate, delay_cycles=1, current_lag_s=cfg.drive.current_lag_s
+            cfg.model, rate, delay_s=delay_s, current_lag_s=cfg.drive.current_lag_s
         )
         ctrl = cascade_controller(ControlParams.from_config(cfg))
         m = closed_loop_matrix(plant, ctrl)
@@ -98,6 +99,7 @@ def check_closed_loop(cfg: HwConfig) -> None:
             cfg.source,
             "control.balance",
             f"these control.balance/control.tracking gains do not stabilise the design "
-            f"model at {rate:g} Hz with the one-cycle delay (largest |z| = {radius:.4f} ≥ 1; "
+            f"model at {rate:g} Hz with a {delay_s * 1e3:g} ms command delay (largest |z| = "
+            f"{radius:.4f} ≥ 1; "
             "tools/design_gains.py designs stable ones)",
         )

@@ -445,6 +445,7 @@ class LqrDesign:
     current_lag_s: float
     weights: LqrWeights
     n_models: int = 1  # plants the structured gain was optimised over
+    delay_s: float = math.nan  # the command delay designed for [s]
 
 
 def _design_model(
@@ -531,6 +532,7 @@ def design_lqr(
     weights: LqrWeights = COMMITTED_WEIGHTS,
     *,
     delay_cycles: int = 1,
+    delay_s: float | None = None,
     current_lag_s: float = 0.0,
     robust_models: Sequence[ModelParams] = (),
 ) -> LqrDesign:
@@ -552,7 +554,9 @@ def design_lqr(
     import scipy.optimize as sopt
 
     plants = [
-        discrete_plant(m, rate_hz, delay_cycles=delay_cycles, current_lag_s=current_lag_s)
+        discrete_plant(
+            m, rate_hz, delay_cycles=delay_cycles, delay_s=delay_s, current_lag_s=current_lag_s
+        )
         for m in (model, *robust_models)
     ]
     mats = [
@@ -618,10 +622,11 @@ def design_lqr(
         cost_full=cost_full,
         cost_structured=J_nominal,
         rate_hz=rate_hz,
-        delay_cycles=delay_cycles,
+        delay_cycles=plants[0].delay_cycles,
         current_lag_s=current_lag_s,
         weights=weights,
         n_models=len(plants),
+        delay_s=plants[0].delay_s,
     )
 
 
@@ -633,11 +638,12 @@ class LoopReport:
     """The discrete closed loop of one gain set at one rate (see :func:`evaluate_loop`)."""
 
     rate_hz: float
-    delay_cycles: int
+    delay_cycles: int  # length of the delay line (⌈delay_s · rate⌉)
     margins: Margins
     eigenvalues: np.ndarray  # closed-loop z-plane eigenvalues (nominal plant)
     mismatch_spectral_radius: float  # worst over (mass, inertia) ∈ {1 − f, 1, 1 + f}²
     mismatch_fraction: float
+    delay_s: float = math.nan  # the command delay evaluated [s]
 
     @property
     def s_plane_eigenvalues(self) -> np.ndarray:
@@ -658,16 +664,22 @@ def evaluate_loop(
     model: ModelParams,
     *,
     delay_cycles: int = 1,
+    delay_s: float | None = None,
     current_lag_s: float = 0.0,
     mismatch_fraction: float = MISMATCH_FRACTION,
 ) -> LoopReport:
     """Margins, eigenvalues and mismatch robustness of ``params`` on ``model``'s plant.
 
-    The controller keeps its gains; the *plant* is varied for the mismatch check.
+    The command delay is ``delay_s`` [s] if given, else ``delay_cycles`` periods. The
+    controller keeps its gains; the *plant* is varied for the mismatch check.
     """
     ctrl = cascade_controller(params)
     plant = discrete_plant(
-        model, params.rate_hz, delay_cycles=delay_cycles, current_lag_s=current_lag_s
+        model,
+        params.rate_hz,
+        delay_cycles=delay_cycles,
+        delay_s=delay_s,
+        current_lag_s=current_lag_s,
     )
     f = mismatch_fraction
     worst = 0.0
@@ -677,14 +689,16 @@ def evaluate_loop(
                 model.scaled(mass=mass, inertia=inertia),
                 params.rate_hz,
                 delay_cycles=delay_cycles,
+                delay_s=delay_s,
                 current_lag_s=current_lag_s,
             )
             worst = max(worst, spectral_radius(p, ctrl))
     return LoopReport(
         rate_hz=params.rate_hz,
-        delay_cycles=delay_cycles,
+        delay_cycles=plant.delay_cycles,
         margins=loop_margins(plant, ctrl),
         eigenvalues=closed_loop_eigenvalues(plant, ctrl),
         mismatch_spectral_radius=worst,
         mismatch_fraction=f,
+        delay_s=plant.delay_s,
     )

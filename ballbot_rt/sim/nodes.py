@@ -13,6 +13,12 @@ Protocol (docs/ARCHITECTURE.md, hw_config/ballbot.dbc). Per SYNC from the contro
 
 ``DRIVE_*_CMD`` is applied only with a valid CRC, the controller's Sender and the counter
 of the last SYNC; anything else is counted in :attr:`SimulatedRobot.stats` and dropped.
+**Latency** (docs/DESIGN.md §4.7): a drive applies a command when it arrives. In real time
+that is when the frame is received. In lockstep the frame is handled at the SYNC instant
+t_k (one thread, program order), so its current is applied ``sim.command_delay_s`` later,
+at t_k + d, inside the next period's integration — d rounded to a whole number of plant
+sub-steps (exact for the committed 0.5 ms at 500 Hz × 4); the drive's bookkeeping
+(enable, watchdog time) is still done at t_k.
 A drive is enabled by ``Enable = 1``; its **watchdog** (armed while enabled) disables it
 with ``FaultWatchdog`` when no valid command arrived for ``drive.watchdog_s`` (simulated
 time in lockstep, monotonic time in real time); a valid command with ``Enable = 0``
@@ -31,6 +37,7 @@ drive position = encoder counts of θ (floor, 24-bit wrap), velocity = θ̇ of t
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -56,6 +63,8 @@ from .faults import Fault
 from .plant import ImuModel, Plant, PlantSpec, encoder_counts
 
 __all__ = ["DriveNode", "SimulatedRobot"]
+
+log = logging.getLogger(__name__)
 
 _DEG = 180.0 / math.pi
 _TIME_EPS_S = 1e-9  # comparisons of times that are sums of periods
@@ -184,6 +193,22 @@ class SimulatedRobot:
             )
         self._period_s = cfg.control.period_s
         self._substeps = cfg.sim.substeps
+        # Lockstep: the command delay in whole sub-steps. Whole, not a split sub-step: every
+        # plant integrates on its own fixed grid (RK4 with the exact current lag here, a
+        # fixed timestep in MuJoCo), which a split step would break; the rounding error is
+        # at most half a sub-step (0.25 ms at 500 Hz × 4; 0 for the committed 0.5 ms).
+        delay_s = cfg.command_delay_s
+        self._delay_steps = min(self._substeps, round(delay_s * self._substeps / self._period_s))
+        if abs(self._delay_steps * self._period_s / self._substeps - delay_s) > 1e-12:
+            log.info(
+                "sim.command_delay_s %.6g s applied as %d of %d sub-steps (%.6g s)",
+                delay_s,
+                self._delay_steps,
+                self._substeps,
+                self._delay_steps * self._period_s / self._substeps,
+            )
+        # Commands taken at the SYNC instant, applied at t_k + d (lockstep, d > 0).
+        self._pending_a: list[float | None] = [None, None]
         self._cpr = cfg.drive.encoder_counts_per_rev
         self._watchdog_s = cfg.drive.watchdog_s
         self._hb_period_s = cfg.can.heartbeat_period_s
@@ -301,7 +326,11 @@ class SimulatedRobot:
         self.stats["sync"] += 1
         if self.lockstep:
             if self.sync_count > 0:
-                self._advance(self._substeps)
+                n_d = self._delay_steps
+                if n_d:  # the last commands arrive d after the last SYNC
+                    self._advance(n_d)
+                    self._apply_pending()
+                self._advance(self._substeps - n_d)
             now = self.plant.t_s
         else:
             mono = self._clock()
@@ -357,7 +386,20 @@ class SimulatedRobot:
         elif not (d.faults or d.fallen):
             d.enabled = True
             d.current_cmd_a = current_a
-        self.plant.set_current(axis, d.current_cmd_a if d.enabled else 0.0)
+        value = d.current_cmd_a if d.enabled else 0.0
+        if self.lockstep and self._delay_steps:
+            self._pending_a[axis] = value  # acts at t_k + d (see _on_sync)
+        else:
+            self.plant.set_current(axis, value)
+
+    def _apply_pending(self) -> None:
+        """Lockstep: the commands taken at the last SYNC reach the plant (t_k + d)."""
+        pending = self._pending_a
+        for axis in (0, 1):
+            value = pending[axis]
+            if value is not None:
+                self.plant.set_current(axis, value)
+                pending[axis] = None
 
     def _on_estop(self, data: bytes | bytearray) -> None:
         try:
@@ -378,6 +420,7 @@ class SimulatedRobot:
     def _disable(self, d: DriveNode) -> None:
         d.enabled = False
         d.current_cmd_a = 0.0
+        self._pending_a[d.axis] = None  # a disabled drive applies nothing it had taken
         self.plant.set_current(d.axis, 0.0)
 
     def _check_drives(self, now: float) -> None:

@@ -20,10 +20,15 @@ CYCLIC = ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS")
 
 @pytest.fixture
 def make_pair(hw: HwConfig, virtual_channel: str, codec):
-    """Factory of (controller, robot, cfg) on a fresh virtual channel; noise off."""
+    """Factory of (controller, robot, cfg) on a fresh virtual channel; noise off.
+
+    No command delay unless asked for: these tests read the plant's setpoint right after a
+    command; the delay has its own tests (test_command_delay.py).
+    """
     buses = []
 
     def make(tilt_deg=(2.0, -1.0), **sim_changes):
+        sim_changes = {"command_delay_s": 0.0} | sim_changes
         cfg = quiet(hw, initial_tilt_deg=list(tilt_deg), **sim_changes)
         channel = f"{virtual_channel}-{len(buses)}"
         ctl = Controller(cfg, channel, codec)

@@ -112,6 +112,7 @@ class ControlConfig:
     friction_comp_nm: float = _f(default=0.0, ge=0.0, le=100.0)
     friction_comp_speed_radps: float = _f(default=0.05, gt=0.0, le=10.0)
     friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
+    # near rest the feedback torque's sign is taken low-passed at this cutoff [Hz], 0 = raw
     friction_comp_filter_hz: float = _f(default=0.0, ge=0.0, le=1000.0)
 
     @property
@@ -486,7 +487,9 @@ def resolve_command_delay_s(value: Any, period_s: float, source: str = "<default
         return period_s
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(
-            source, key, f"expected a number of seconds or {COMMAND_DELAY_CYCLE!r}, got {_show(value)}"
+            source,
+            key,
+            f"expected a number of seconds or {COMMAND_DELAY_CYCLE!r}, got {_show(value)}",
         )
     d = float(value)
     # A whole period written as a number (0.002 at 500 Hz) is that period, to the ppb.

@@ -83,14 +83,15 @@ def report_loop(label: str, cfg: HwConfig, params: ControlParams) -> None:
         f"   state feedback τ = {sf.k_theta:.4g} θ + {sf.k_phi:.4g} φ + {sf.k_dtheta:.4g} θ̇ "
         f"+ {sf.k_dphi:.4g} φ̇ + {sf.k_int:.4g} ∫θ   [N·m, rad, s]"
     )
-    for rate, delay_s, what in (
+    cases = [
         (rate, delay_s, what)
         for rate in RATES_HZ
         for delay_s, what in (
             (resolve_command_delay_s(cfg.sim.command_delay_s, 1.0 / rate), "sim.command_delay_s"),
             (1.0 / rate, "one cycle"),
         )
-    ):
+    ]
+    for rate, delay_s, what in cases:
         p = dataclasses.replace(params, rate_hz=rate)
         rep = design.evaluate_loop(
             p, cfg.model, delay_s=delay_s, current_lag_s=cfg.drive.current_lag_s
@@ -237,7 +238,7 @@ def _main(argv: Sequence[str] | None) -> int:
     des, bal, trk = designed_gains(cfg)
     w = des.weights
     print(
-        f"design: discrete LQR at {des.rate_hz:g} Hz, delay {des.delay_cycles} cycle, current "
+        f"design: discrete LQR at {des.rate_hz:g} Hz, delay {des.delay_cycles} cycle (the bound), current "
         f"lag {des.current_lag_s * 1e3:g} ms, {des.n_models} plants (nominal + ±20 % mass/inertia)"
     )
     print(

@@ -18,13 +18,21 @@ from ..runtime.loop import RunSpec
 from ..runtime.states import State
 from .session import SessionOptions, run_session
 
-__all__ = ["NOISE_SETTLE_S", "NOISE_WINDOW_S", "BalanceNoise", "balance_noise", "current_noise_rms_a"]
+__all__ = [
+    "NOISE_SETTLE_S",
+    "NOISE_WINDOW_S",
+    "BalanceNoise",
+    "balance_noise",
+    "current_noise_rms_a",
+]
 
 NOISE_WINDOW_S = 1.0  # the moving mean the noise is measured about: slower is effort, not buzz
 NOISE_SETTLE_S = 1.0  # BALANCE cycles skipped at the start (the take-over transient)
 
 
-def current_noise_rms_a(current_a: np.ndarray, rate_hz: float, window_s: float = NOISE_WINDOW_S) -> float:
+def current_noise_rms_a(
+    current_a: np.ndarray, rate_hz: float, window_s: float = NOISE_WINDOW_S
+) -> float:
     """rms of ``current_a`` minus its centred moving mean over ``window_s`` [A].
 
     Only samples with a full window are counted (the ends are left out).

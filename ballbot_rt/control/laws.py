@@ -13,8 +13,10 @@ ball angle θ (encoder, *relative to the body*) and rate θ̇, and the plan's φ
    body *back* (model.linearize), so a body leaning forward of φ_d (e < 0) needs τ > 0.
    τ_ff is the plan's Eq. 14 torque, used only when ``feedforward`` is on.
 3. Coulomb friction compensation (optional, ``friction_comp_nm`` = D̂_c > 0): τ += D̂_c σ with
-   σ = w sgn(θ̇) + (1 − w) sat(τ_fb/τ_s), w = min(|θ̇|/v_s, 1), τ_fb the previous cycle's
-   feedback torque. Rolling, it cancels the D_c sgn(θ̇) term of Eq. 5; near rest the
+   σ = w sgn(θ̇) + (1 − w) sat(τ̄_fb/τ_s), w = min(|θ̇|/v_s, 1), τ̄_fb the previous cycle's
+   feedback torque low-passed at ``friction_comp_filter_hz`` (first order; 0 = unfiltered).
+   The filter keeps it quiet at rest (docs/DESIGN.md §3.5): raw, the IMU noise in τ_fb came
+   out × D̂_c/τ_s as motor current. Rolling, it cancels the D_c sgn(θ̇) term of Eq. 5; near rest the
    joint sticks (a dead band of ±D_c ≈ ±0.72° of gravity torque) and the compensation
    pushes in the direction the feedback asks for, so the balancing loop does not have to
    fall through the dead band first — without it the ball hunts in stick–slip cycles of
@@ -89,10 +91,10 @@ class ControlParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ControlParams.{name} must be positive and finite, got {value!r}")
-        if not (math.isfinite(self.friction_comp_nm) and self.friction_comp_nm >= 0.0):
-            raise ValueError(
-                f"ControlParams.friction_comp_nm must be ≥ 0, got {self.friction_comp_nm!r}"
-            )
+        for name in ("friction_comp_nm", "friction_comp_filter_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"ControlParams.{name} must be ≥ 0, got {value!r}")
 
     @property
     def dt_s(self) -> float:
@@ -140,7 +142,7 @@ class PlaneController:
 
     Readable after each ``update`` (telemetry): ``phi_c``, ``phi_d``, ``tau_nm`` (total
     commanded), ``tau_ff_nm`` (feedforward used), ``tau_fc_nm`` (friction compensation),
-    ``tau_fb_nm`` (feedback part), ``current_a``, ``saturated`` (current or slew limit active
+    ``tau_fb_nm`` (feedback part), ``tau_fb_lp_nm`` (it low-passed, for the compensation), ``current_a``, ``saturated`` (current or slew limit active
     this cycle), ``phi_c_saturated``, ``valid``.
     """
 
@@ -235,7 +237,8 @@ class PlaneController:
             self.valid = False
             return prev
         tau_ff_used = tau_ff if self._ff else 0.0
-        # Friction compensation (module docstring, item 3), from last cycle's feedback torque.
+        # Friction compensation (module docstring, item 3), from last cycle's feedback torque
+        # (near rest low-passed: tau_fb_lp_nm, updated at the end of the cycle).
         tau_fc = 0.0
         if self._fc_nm > 0.0 and not (self._ff and dtheta_p != 0.0):
             w = abs(dtheta) * self._inv_fc_speed
@@ -299,6 +302,7 @@ class PlaneController:
         self.tau_ff_nm = tau_ff_used
         self.tau_fc_nm = tau_fc
         self.tau_fb_nm = -u
+        # τ̄_fb for the next cycle's compensation (one float of state: no allocation).
         a = self._fc_alpha
         self.tau_fb_lp_nm = -u if a == 1.0 else self.tau_fb_lp_nm + a * (-u - self.tau_fb_lp_nm)
         self.tau_nm = current * kt

@@ -160,7 +160,32 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
     ),
     # bus load
     "10 kbit/s bus": (sub("bitrate: 1000000", "bitrate: 10000"), "bus load"),
-    "5 kHz loop on 1 Mbit/s": (sub("rate_hz: 500.0", "rate_hz: 5000.0"), "bus load"),
+    "5 kHz loop on 1 Mbit/s": (  # (a 0.2 ms period: the command delay is one cycle)
+        lambda t: sub("command_delay_s: 0.0005", "command_delay_s: cycle")(
+            sub("rate_hz: 500.0", "rate_hz: 5000.0")(t)
+        ),
+        "bus load",
+    ),
+    "command delay beyond one period": (
+        sub("command_delay_s: 0.0005", "command_delay_s: 0.0025"),
+        "sim.command_delay_s: expected 0 ≤ d ≤ the control period 0.002 s",
+    ),
+    "negative command delay": (
+        sub("command_delay_s: 0.0005", "command_delay_s: -0.0001"),
+        "sim.command_delay_s: expected 0 ≤ d",
+    ),
+    "command delay neither a number nor cycle": (
+        sub("command_delay_s: 0.0005", "command_delay_s: period"),
+        "sim.command_delay_s: expected a number of seconds or 'cycle', got 'period'",
+    ),
+    "command delay true": (
+        sub("command_delay_s: 0.0005", "command_delay_s: true"),
+        "sim.command_delay_s: expected a number of seconds",
+    ),
+    "command delay infinite": (
+        sub("command_delay_s: 0.0005", "command_delay_s: .inf"),
+        "sim.command_delay_s: expected a finite number",
+    ),
     "heartbeats at 1 kHz": (
         sub("heartbeat_period_s: 0.1", "heartbeat_period_s: 0.001"),
         "bus load",

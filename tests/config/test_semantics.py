@@ -58,15 +58,19 @@ def test_config_check_and_run_summary_use_the_same_number(hw: HwConfig) -> None:
                 check_bus_load(cfg)
 
 
-@pytest.mark.parametrize("scale", [0.05, 0.5, 1.0, 3.0, 30.0])
+@pytest.mark.parametrize("scale", [0.05, 0.5, 1.0, 3.0, 30.0, 100.0])
 def test_stability_check_agrees_with_the_design_model(hw: HwConfig, scale, tmp_path) -> None:
-    """Scale the inner loop's gains: accepted exactly when design.py's loop is stable."""
+    """Scale the inner loop's gains: accepted exactly when design.py's loop is stable (with
+    the configured command delay)."""
     balance = dataclasses.replace(
         hw.control.balance, kp=hw.control.balance.kp * scale, kd=hw.control.balance.kd * scale
     )
     cfg = dataclasses.replace(hw, control=dataclasses.replace(hw.control, balance=balance))
     plant = discrete_plant(
-        cfg.model, cfg.control.rate_hz, delay_cycles=1, current_lag_s=cfg.drive.current_lag_s
+        cfg.model,
+        cfg.control.rate_hz,
+        delay_s=cfg.command_delay_s,
+        current_lag_s=cfg.drive.current_lag_s,
     )
     stable = spectral_radius(plant, cascade_controller(ControlParams.from_config(cfg))) < 1.0
     text = GOOD.replace("kp: 1158.8", f"kp: {balance.kp!r}", 1).replace(
@@ -82,12 +86,12 @@ def test_stability_check_agrees_with_the_design_model(hw: HwConfig, scale, tmp_p
 
 def test_the_stability_scan_covers_both_outcomes(hw: HwConfig) -> None:
     radii = []
-    for scale in (0.05, 1.0, 30.0):
+    for scale in (0.05, 1.0, 100.0):
         b = dataclasses.replace(
             hw.control.balance, kp=hw.control.balance.kp * scale, kd=hw.control.balance.kd * scale
         )
         cfg = dataclasses.replace(hw, control=dataclasses.replace(hw.control, balance=b))
-        plant = discrete_plant(cfg.model, 500.0, delay_cycles=1, current_lag_s=0.0005)
+        plant = discrete_plant(cfg.model, 500.0, delay_s=0.0005, current_lag_s=0.0005)
         radii.append(spectral_radius(plant, cascade_controller(ControlParams.from_config(cfg))))
     assert radii[1] < 1.0 and radii[0] > 1.0 and radii[2] > 1.0
     assert np.all(np.isfinite(radii))
@@ -107,3 +111,24 @@ def test_loading_a_config_does_not_import_scipy() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     ).stdout
     assert out.strip() == "[]", out
+
+
+@pytest.mark.parametrize(
+    ("text", "want_s"),
+    [
+        ("cycle", 0.002),
+        ("0.0", 0.0),
+        ("0.0005", 0.0005),
+        ("0.002", 0.002),
+        ("0.0020000000001", 0.002),
+    ],
+)
+def test_command_delay_values(text: str, want_s: float, tmp_path) -> None:
+    """A number in [0, period] (a whole period to the ppb is the period) or ``cycle``."""
+    cfg = load_robot_config(
+        write_yaml(tmp_path, GOOD.replace("command_delay_s: 0.0005", f"command_delay_s: {text}"))
+    )
+    assert cfg.command_delay_s == want_s
+    fast = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, rate_hz=1000.0))
+    if text == "cycle":  # one period of whatever rate the config runs at
+        assert fast.command_delay_s == 0.001

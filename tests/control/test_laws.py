@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -109,7 +110,9 @@ def test_feedforward_toggle(params: ControlParams) -> None:
 
 
 def test_friction_compensation(params: ControlParams) -> None:
-    p = dataclasses.replace(params, friction_comp_nm=4.0, friction_comp_speed_radps=0.01)
+    p = dataclasses.replace(
+        params, friction_comp_nm=4.0, friction_comp_speed_radps=0.01, friction_comp_filter_hz=0.0
+    )
     ctrl = PlaneController(p)
     ctrl.update(0.0, 0.0, 0.0, dtheta=0.5)  # rolling forward: cancel Coulomb friction
     assert ctrl.tau_fc_nm == pytest.approx(4.0)
@@ -127,6 +130,50 @@ def test_friction_compensation(params: ControlParams) -> None:
     assert ctrl.tau_fc_nm == 0.0
     ctrl.update(0.0, 0.0, 0.0, 0.5, dtheta_p=0.0)
     assert ctrl.tau_fc_nm == pytest.approx(4.0)
+
+
+def test_friction_compensation_near_rest_uses_the_filtered_feedback(params: ControlParams) -> None:
+    """σ near rest = sat(τ̄_fb/τ_s) with τ̄_fb the feedback torque low-passed at f_c:
+    τ̄_k = τ̄_{k−1} + a (τ_fb,k − τ̄_{k−1}), a = 1 − e^{−2π f_c T}, used from the next cycle."""
+    f_hz, ts_nm, dc_nm = 2.0, 0.5, 4.0
+    p = dataclasses.replace(
+        params,
+        friction_comp_nm=dc_nm,
+        friction_comp_torque_nm=ts_nm,
+        friction_comp_filter_hz=f_hz,
+    )
+    a = 1.0 - math.exp(-2.0 * math.pi * f_hz * p.dt_s)
+    ctrl = PlaneController(p)
+    rng = np.random.default_rng(5)
+    lp = 0.0
+    for k in range(400):
+        phi = math.radians(0.05 * math.sin(0.03 * k)) + rng.normal(0.0, 1e-4)
+        ctrl.update(phi, 0.0, 0.0, 0.0)  # at rest: w = 0, all of σ from τ̄_fb
+        assert ctrl.tau_fc_nm == pytest.approx(dc_nm * max(-1.0, min(1.0, lp / ts_nm)), abs=1e-12)
+        lp += a * (ctrl.tau_fb_nm - lp)
+        assert ctrl.tau_fb_lp_nm == pytest.approx(lp, rel=1e-12, abs=1e-15)
+    assert lp != 0.0
+    ctrl.reset()
+    assert ctrl.tau_fb_lp_nm == 0.0
+    ctrl.update(0.0, 0.0, 0.0, 0.0)
+    assert ctrl.tau_fc_nm == 0.0
+
+
+def test_filtered_friction_compensation_is_quiet_at_rest(params: ControlParams) -> None:
+    """IMU noise at rest (0.01° rms): raw, τ_fc follows the noise × D̂_c/τ_s; filtered at
+    f_c its noise shrinks about as √(f_c / bandwidth)."""
+    rng = np.random.default_rng(11)
+    noise = rng.normal(0.0, math.radians(0.01), size=(3000, 2)) * np.array([1.0, 5.0])
+    spread = {}
+    for f_hz in (0.0, 0.5):
+        ctrl = PlaneController(dataclasses.replace(params, friction_comp_filter_hz=f_hz))
+        fc = []
+        for phi, dphi in noise:
+            ctrl.update(float(phi), float(dphi), 0.0, 0.0)
+            fc.append(ctrl.tau_fc_nm)
+        spread[f_hz] = float(np.std(fc[500:]))
+    assert spread[0.0] > 0.5  # N·m: the buzz of the raw sign
+    assert spread[0.5] < 0.15 * spread[0.0]
 
 
 def test_reset_sets_slew_start_and_clears_integrators(params: ControlParams) -> None:

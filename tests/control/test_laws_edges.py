@@ -46,7 +46,8 @@ def test_a_reset_controller_is_a_new_controller(params: ControlParams) -> None:
 
 
 def test_friction_compensation_blends_speed_sign_and_feedback_sign(params: ControlParams) -> None:
-    params = dataclasses.replace(params, friction_comp_torque_nm=0.5)  # τ_s ≠ 1: scale shows
+    # τ_s ≠ 1: its scale shows; unfiltered feedback sign (the filter: test_laws.py)
+    params = dataclasses.replace(params, friction_comp_torque_nm=0.4, friction_comp_filter_hz=0.0)
     fc = params.friction_comp_nm
     v_s = params.friction_comp_speed_radps
     tau_s = params.friction_comp_torque_nm

@@ -29,12 +29,13 @@ def test_strictly_positive_parameters(hw: HwConfig, name: str, value: float) -> 
         dataclasses.replace(params, **{name: value})
 
 
-def test_friction_compensation_may_be_off_but_not_negative(hw: HwConfig) -> None:
+@pytest.mark.parametrize("name", ["friction_comp_nm", "friction_comp_filter_hz"])
+def test_friction_compensation_may_be_off_but_not_negative(hw: HwConfig, name: str) -> None:
     params = ControlParams.from_config(hw)
-    assert dataclasses.replace(params, friction_comp_nm=0.0).friction_comp_nm == 0.0
-    for bad in (-0.1, float("nan")):
-        with pytest.raises(ValueError, match="friction_comp_nm"):
-            dataclasses.replace(params, friction_comp_nm=bad)
+    assert getattr(dataclasses.replace(params, **{name: 0.0}), name) == 0.0
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=name):
+            dataclasses.replace(params, **{name: bad})
 
 
 def test_safe_defaults_feedforward_and_friction_compensation_off(hw: HwConfig) -> None:
@@ -52,3 +53,4 @@ def test_safe_defaults_feedforward_and_friction_compensation_off(hw: HwConfig) -
     )
     assert bare.feedforward is False
     assert bare.friction_comp_nm == 0.0
+    assert bare.friction_comp_filter_hz == 0.0

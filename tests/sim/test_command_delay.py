@@ -92,7 +92,7 @@ def test_watchdog_counts_from_the_sync_instant(make):
     """The drive's bookkeeping stays at t_k: the watchdog trips as without a delay."""
     trips = []
     for delay in (0.0, "cycle"):
-        ctl, robot, cfg, _ = make(delay)
+        ctl, robot, _cfg, _ = make(delay)
         for _ in range(5):
             ctl.cycle(robot, currents_a=(0.5, 0.5))
         for i in range(100):

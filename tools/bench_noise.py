@@ -10,11 +10,12 @@ command delay) and prints per axis, over the BALANCE cycles after the first
 * current noise: rms of the commanded current minus its 1 s centred moving mean [A]
   (``report.current_noise_rms_a``) — the buzz, without the slow station-keeping effort;
 * the plain rms about the mean [A], for comparison;
-* station-keeping error: max and final distance of the plant's ball from where it started
-  (the simulator's truth, not the controller's estimate) [mm].
+* station-keeping error: the largest distance of the measured floor position (telemetry
+  ``pos``, the controller's r(θ + φ)) from the start, and the final distance of the
+  plant's ball from where it started (the simulator's truth) [mm].
 
 ``--no-friction-comp`` sets ``control.friction_comp_nm = 0`` (the linear feedback's own
-noise); ``--scheme`` picks the near-rest friction-compensation scheme to compare.
+noise).
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ def main() -> int:
             f"{r.rms_about_mean_a[i]:.3f} A rms about the mean"
         )
     print(
-        f"   station keeping (plant truth): max {1e3 * r.station_max_m:.2f} mm, "
-        f"final {1e3 * r.station_final_m:.2f} mm; end {r.end}"
+        f"   station keeping: max {1e3 * r.station_max_m:.2f} mm (measured), "
+        f"final {1e3 * r.station_final_m:.2f} mm (plant truth); end {r.end}"
     )
     return 0 if np.isfinite(r.station_max_m) else 1
 

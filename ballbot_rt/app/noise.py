@@ -16,6 +16,7 @@ import numpy as np
 from ..config import HwConfig
 from ..runtime.loop import RunSpec
 from ..runtime.states import State
+from ..sim.backend import make_plant
 from .session import SessionOptions, run_session
 
 __all__ = [
@@ -81,11 +82,10 @@ def balance_noise(cfg: HwConfig, seconds: float, log_dir: Path) -> BalanceNoise:
     noise = tuple(current_noise_rms_a(cur[:, i], rate) for i in range(2))
     about = tuple(float(np.std(cur[:, i])) for i in range(2))
     pos = a["pos"][sel]
-    r_ball = cfg.model.r_ball_m
-    # The ball starts at r (θ₀ + φ₀) with θ₀ = 0 (the plant's initial pose, sim.initial_tilt_deg).
-    start = [r_ball * math.radians(v) for v in cfg.sim.initial_tilt_deg]
-    planes = res.robot.plant.planes
-    final = math.hypot(*(pl.position_m(r_ball) - s for pl, s in zip(planes, start, strict=True)))
+    # Where the ball started: a fresh plant of the same config is at the initial pose.
+    x0, y0 = make_plant(cfg).world_position_m()
+    x1, y1 = res.robot.plant.world_position_m()
+    final = math.hypot(x1 - x0, y1 - y0)
     return BalanceNoise(
         noise_rms_a=(noise[0], noise[1]),
         rms_about_mean_a=(about[0], about[1]),

@@ -28,8 +28,9 @@ control:
   rate_hz: 500.0
   # Gains: `tools/design_gains.py --write hw_config/ballbot.yaml` (discrete LQR at 500 Hz
   # with the one-cycle delay, integral action on θ, ±20 % mass/inertia plants, mapped
-  # exactly onto this cascade — see ballbot_rt/control/design.py). The script prints the
-  # eigenvalues and margins at 500 Hz and 1 kHz; tests/control/test_design.py checks them.
+  # exactly onto this cascade — see ballbot_rt/gains/design.py). The script prints the
+  # eigenvalues and margins at 500 Hz and 1 kHz for sim.command_delay_s and for one full
+  # cycle; tests/gains/test_design.py checks them.
   balance:                  # inner PID on e = ℓ sin φ_d − ℓ sin φ  →  τ [N·m/m]
     kp: 1158.8
     ki: 0.0                 # keep 0: θ's integrator already removes offsets
@@ -53,7 +54,12 @@ control:
   # real Coulomb friction (identify it first on hardware): here 0.96 D_c.
   friction_comp_nm: 4.2
   friction_comp_speed_radps: 0.01   # above: sgn(θ̇); below: blend to the feedback's sign
-  friction_comp_torque_nm: 1.0      # near rest: ramp of the feedback torque's sign
+  friction_comp_torque_nm: 0.5      # near rest: ramp of the (filtered) feedback torque's sign
+  # Near rest the feedback torque's sign is taken low-passed at this cutoff: raw, the IMU
+  # noise in τ_fb came out × D̂_c/τ_s as current (0.54 A rms at rest instead of the linear
+  # loop's 0.14 A) and kicked the resting ball into stick–slip; filtered 0.15 A
+  # (tools/bench_noise.py, docs/DESIGN.md §3.5). 0 = unfiltered.
+  friction_comp_filter_hz: 0.5
 
 safety:
   tilt_limit_deg: 12.0
@@ -122,3 +128,12 @@ sim:
   fall_tilt_deg: 30.0
   initial_tilt_deg: [0.0, 0.0]
   faults: []
+  # SYNC → command time: a simulated drive applies a command this long after the SYNC its
+  # measurement answered (lockstep; real time: when it arrives), and the load-time gain
+  # check uses it (docs/DESIGN.md §4.7). The real loop's, measured with the in-process bus
+  # (`.venv/bin/python tools/bench_loop.py --latency`, 2-core VM under load): p50 0.16 ms,
+  # p99 0.28 ms with the simulator inline; 0.40 / 0.84 ms with it on its own thread (GIL).
+  # Rounded up to the plant's 0.5 ms sub-step (the simulator applies whole sub-steps).
+  # A CAN bus adds the frames' wire time (~0.5 ms of SYNC + answers at 1 Mbit/s).
+  # 0 ≤ d ≤ one period; `cycle` = one full period (the gain design's bound).
+  command_delay_s: 0.0005

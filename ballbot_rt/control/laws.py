@@ -174,6 +174,7 @@ class PlaneController:
     )
 
     def __init__(self, params: ControlParams) -> None:
+        # mutate: equivalent — kept for callers; nothing in the package reads it
         self.params = params
         dt = params.dt_s
         self.outer = Pid(params.tracking, dt, output_limit=params.phi_c_limit_rad)
@@ -240,6 +241,7 @@ class PlaneController:
         # Friction compensation (module docstring, item 3), from last cycle's feedback torque
         # (near rest low-passed: tau_fb_lp_nm, updated at the end of the cycle).
         tau_fc = 0.0
+        # mutate: equivalent[> → >=] — with D̂_c = 0 the branch gives 0·σ (σ ∈ [−1, 1]) = 0 too
         if self._fc_nm > 0.0 and not (self._ff and dtheta_p != 0.0):
             w = abs(dtheta) * self._inv_fc_speed
             # mutate: equivalent[> → >=] — at θ̇ = 0, w = 0: the sign has weight 0
@@ -251,6 +253,7 @@ class PlaneController:
                 s_tau = self.tau_fb_lp_nm * self._inv_fc_torque
                 # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
                 s_tau = 1.0 if s_tau > 1.0 else (-1.0 if s_tau < -1.0 else s_tau)
+                # mutate: equivalent[* → /] — sgn_v is ±1.0: w / ±1 = w · ±1 exactly
                 sigma = w * sgn_v + (1.0 - w) * s_tau
             tau_fc = self._fc_nm * sigma
         tau_off = tau_ff_used + tau_fc
@@ -304,6 +307,8 @@ class PlaneController:
         self.tau_fb_nm = -u
         # τ̄_fb for the next cycle's compensation (one float of state: no allocation).
         a = self._fc_alpha
+        # mutate: equivalent[1.0 → 2.0] — a = 1 (no filter) then takes τ̄ + 1·(τ_fb − τ̄) = τ_fb
+        # (to rounding); the branch only keeps the unfiltered law bit-identical
         self.tau_fb_lp_nm = -u if a == 1.0 else self.tau_fb_lp_nm + a * (-u - self.tau_fb_lp_nm)
         self.tau_nm = current * kt
         self.current_a = current

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from ballbot_rt.config import HwConfig
-from ballbot_rt.control.laws import ControlParams, PlaneController
+from ballbot_rt.control.laws import BallbotController, ControlParams, PlaneController
 
 
 @pytest.fixture
@@ -111,3 +111,104 @@ def test_reset_clamps_into_the_limit_and_refuses_non_finite(params: ControlParam
     for asked, expect in ((1e9, lim), (-1e9, -lim), (float("nan"), 0.0), (float("-inf"), 0.0)):
         ctrl.reset(asked)
         assert ctrl.current_a == expect, asked
+
+
+def test_reset_clears_what_telemetry_reads(params: ControlParams) -> None:
+    """After reset the torque parts read as a new controller's: zero (the next cycle's
+    compensation starts from no feedback history)."""
+    p = dataclasses.replace(params, feedforward=True, friction_comp_filter_hz=5.0)
+    ctrl = PlaneController(p)
+    for k in range(20):
+        ctrl.update(*_inputs(k)[:8], tau_ff=2.0)
+    ctrl.update(0.01, 0.0, 0.0, 0.0, tau_ff=2.0)  # the plan at rest: compensation on
+    assert ctrl.tau_ff_nm != 0.0 and ctrl.tau_fc_nm != 0.0 and ctrl.tau_fb_nm != 0.0
+    assert ctrl.tau_fb_lp_nm != 0.0
+    ctrl.reset()
+    assert (ctrl.tau_ff_nm, ctrl.tau_fc_nm, ctrl.tau_fb_nm, ctrl.tau_fb_lp_nm) == (0.0,) * 4
+
+
+def test_no_feedforward_torque_unless_given(params: ControlParams) -> None:
+    """``tau_ff`` defaults to none: omitted, the law is the same as with τ_ff = 0."""
+    p = dataclasses.replace(params, feedforward=True)
+    a, b = PlaneController(p), PlaneController(p)
+    for k in range(10):
+        assert a.update(*_inputs(k)[:8]) == b.update(*_inputs(k)[:8], tau_ff=0.0)
+
+
+def test_friction_compensation_of_a_small_estimate(params: ControlParams) -> None:
+    """D̂_c below 1 N·m still compensates (the switch is D̂_c > 0)."""
+    ctrl = PlaneController(dataclasses.replace(params, friction_comp_nm=0.5))
+    ctrl.update(0.0, 0.0, 0.0, 1.0)
+    assert ctrl.tau_fc_nm == 0.5
+
+
+def test_friction_compensation_is_the_speed_sign_from_v_s_on(params: ControlParams) -> None:
+    """Between v_s and 2 v_s too: the blend ends at v_s."""
+    fc, v_s = params.friction_comp_nm, params.friction_comp_speed_radps
+    ctrl = PlaneController(params)
+    ctrl.update(1e-3, 0.0, 0.0, 0.0)  # some feedback history: a blend would show it
+    for frac in (1.25, -1.5, 1.9):
+        ctrl.update(1e-3, 0.0, 0.0, frac * v_s)
+        assert ctrl.tau_fc_nm == math.copysign(fc, frac)
+
+
+def test_torque_limit_is_the_current_limit_in_torque(params: ControlParams) -> None:
+    assert params.torque_limit_nm == params.current_limit_a * params.torque_per_amp_nm
+
+
+@pytest.mark.parametrize("lean", [1e-3, -1e-3])
+def test_near_rest_sign_saturates_at_tau_s(params: ControlParams, lean: float) -> None:
+    """|τ_fb| = 1.5 τ_s: already the full D̂_c in its direction (sat at ±1, not beyond)."""
+    raw = dataclasses.replace(params, friction_comp_filter_hz=0.0)
+    probe = PlaneController(raw)
+    probe.update(lean, 0.0, 0.0, 0.0)
+    tb = probe.tau_fb_nm
+    ctrl = PlaneController(dataclasses.replace(raw, friction_comp_torque_nm=abs(tb) / 1.5))
+    ctrl.update(lean, 0.0, 0.0, 0.0)
+    assert ctrl.tau_fb_nm == tb
+    ctrl.update(lean, 0.0, 0.0, 0.0)
+    assert ctrl.tau_fc_nm == math.copysign(raw.friction_comp_nm, tb)
+
+
+def test_blend_of_speed_sign_and_feedback_sign(params: ControlParams) -> None:
+    """0 < w < 1 with a feedback history: σ = w sgn(θ̇) + (1 − w) sat(τ̄_fb/τ_s)."""
+    raw = dataclasses.replace(params, friction_comp_filter_hz=0.0)
+    fc, v_s, tau_s = (
+        raw.friction_comp_nm,
+        raw.friction_comp_speed_radps,
+        raw.friction_comp_torque_nm,
+    )
+    for lean, frac in ((1e-4, -0.25), (-1e-4, 0.6)):
+        ctrl = PlaneController(raw)
+        ctrl.update(lean, 0.0, 0.0, 0.0)
+        s_tau = max(-1.0, min(1.0, ctrl.tau_fb_nm / tau_s))
+        assert 0.0 < abs(s_tau) < 1.0
+        ctrl.update(lean, 0.0, 0.0, frac * v_s)
+        w = abs(frac)
+        want = fc * (w * math.copysign(1.0, frac) + (1.0 - w) * s_tau)
+        assert ctrl.tau_fc_nm == pytest.approx(want, rel=1e-12)
+
+
+def test_current_holds_at_the_negative_limit(params: ControlParams) -> None:
+    """Leaning back hard: the current goes to −limit in slew steps and stays there."""
+    ctrl = PlaneController(dataclasses.replace(params, friction_comp_nm=0.0))
+    step = params.current_slew_a_per_s * params.dt_s
+    prev = 0.0
+    for _ in range(50):
+        i = ctrl.update(math.radians(-10.0), 0.0, 0.0, 0.0)
+        assert -params.current_limit_a <= i <= prev and prev - i <= step + 1e-12
+        prev = i
+    assert i == -params.current_limit_a and ctrl.saturated
+
+
+def test_ballbot_reset_resets_both_planes_to_their_currents(params: ControlParams) -> None:
+    bc = BallbotController(params)
+    for k in range(30):
+        bc.x.update(*_inputs(k))
+        bc.y.update(*_inputs(k + 7))
+    assert bc.x.current_a != 0.0 and bc.y.current_a != 0.0
+    bc.reset()
+    assert (bc.x.current_a, bc.y.current_a) == (0.0, 0.0)
+    assert bc.y.outer.i_term == 0.0 and bc.y.tau_fb_nm == 0.0
+    bc.reset(1.5, -2.5)
+    assert (bc.x.current_a, bc.y.current_a) == (1.5, -2.5)

@@ -132,7 +132,7 @@ sim:
   # mujoco = one rigid body on a ball in 3-D (sim/mujoco_plant.py). --plant overrides it.
   plant: planar
   # --- MuJoCo plant only (docs/DESIGN.md §8.3 says why each value) ---
-  mujoco_substeps: 1                     # RK4 steps per control period (1 = 2 ms)
+  mujoco_substeps: 4                     # RK4 steps per period: 0.5 ms, the command delay's grid
   floor_friction: [1.0, 0.01, 0.0]       # ball–floor: sliding, torsional [m], rolling [m]
   contact_solref: [0.001, 1.0]           # contact time constant [s] (≥ 2 steps), damping ratio
   contact_solimp: [0.99, 0.999, 0.0001]  # impedance d_min, d_max, width [m]: ball sinks ≈ 2 µm

@@ -108,7 +108,7 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
         "sim.contact_solimp",
     ),
     "zero MuJoCo steps per period": (
-        sub("mujoco_substeps: 1 ", "mujoco_substeps: 0 "),
+        sub("mujoco_substeps: 4 ", "mujoco_substeps: 0 "),
         "sim.mujoco_substeps",
     ),
     "infinite fault argument": (

@@ -24,6 +24,13 @@ mujoco = pytest.importorskip("mujoco")
 ENCODER_COUNT_RAD = 2.0 * math.pi / 16384
 
 
+@pytest.fixture
+def hw(hw: HwConfig) -> HwConfig:
+    """The committed config at one MuJoCo step per period (2 ms): the step counts below are
+    in those steps (the committed 4 steps serve the command delay's grid, §4.7)."""
+    return with_sim(hw, mujoco_substeps=1)
+
+
 def _mj(hw: HwConfig, **sim) -> MujocoPlant:
     plant = make_plant(with_sim(hw, plant="mujoco", **sim))
     assert isinstance(plant, MujocoPlant)

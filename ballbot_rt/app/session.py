@@ -48,6 +48,7 @@ from ..runtime.clocks import MonotonicClock, SimTimeClock, SimTimeView, Simulate
 from ..runtime.link import ControllerLink
 from ..runtime.loop import ControlLoop, RunResult, RunSpec, Stall
 from ..runtime.reasons import Fault, FaultReason
+from ..runtime.recorder import MCAP_NAME, McapRecorder
 from ..runtime.safety import check_plan_matches_model
 from ..runtime.states import State
 from ..runtime.telemetry import (
@@ -71,6 +72,7 @@ HOST_STALL_EVENTS_KEPT = 20  # summary.json host_stalls.events: the longest ones
 
 if TYPE_CHECKING:
     from ..sim.faults import Fault as SimFault
+    from .live import LiveServer
 
 log = logging.getLogger(__name__)
 _channel_numbers = itertools.count(1)
@@ -164,6 +166,9 @@ class SessionOptions:
     # inline (not on its own thread). SimulatedClock: deterministic timing tests;
     # MonotonicClock: the benchmark's compute time without GIL contention.
     clock: SimulatedClock | MonotonicClock | None = None
+    mcap: bool = True  # write run.mcap (docs/DESIGN.md §6.7)
+    live: tuple[str, int] | None = None  # (host, port): serve the channels (Foxglove WebSocket)
+    live_rate_hz: float = 50.0
 
 
 @dataclass
@@ -358,6 +363,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
     sim_thread: threading.Thread | None = None
     sim_stop = threading.Event()
     logger: CanLogger | None = None
+    recorder: McapRecorder | None = None
+    live: LiveServer | None = None
+    mcap_error: str | None = None
     status: _StatusLine | None = None
     old_handlers: dict[int, Any] = {}
     steps: list[rtsetup.RtStep] = []
@@ -401,10 +409,34 @@ def run_session(opts: SessionOptions) -> SessionResult:
         if opts.install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, on_signal)
+        if opts.live is not None:  # before the run dir: a port in use is bad input (exit 2)
+            from .live import LiveServer
+
+            live = LiveServer(*opts.live, rate_hz=opts.live_rate_hz)
+            closers.append(_Stopper(live))
+            log.info("live view: %s (Foxglove: Open connection → Foxglove WebSocket)", live.url)
         name = opts.run_name or (Path(opts.plan_path).stem if opts.plan_path else opts.mode)
         run_dir = make_run_dir(opts.log_dir, name)
         chan_name = str(channel or cfg.can.channel)
-        logger = CanLogger(log_bus, run_dir / "can.log", chan_name)
+        if opts.mcap or live is not None:
+            recorder = McapRecorder(
+                run_dir / MCAP_NAME if opts.mcap else None,
+                tel,
+                codec,
+                rate_hz=cfg.control.rate_hz,
+                r_ball_m=cfg.model.r_ball_m,
+                plan=spec.plan,
+                fault_text=lambda: str(loop_ref[0].sm.fault_reason) if loop_ref else "",
+            )
+            if live is not None:
+                live.set_channels(recorder.channels)
+                recorder.add_sink(live.publish)
+        logger = CanLogger(
+            log_bus,
+            run_dir / "can.log",
+            chan_name,
+            tap=recorder.frames if recorder is not None else None,
+        )
         clock: Any = None if spec.lockstep else (opts.clock or loop_time or MonotonicClock())
         polled = spec.lockstep or opts.clock is not None
         poll = robot.poll if (robot is not None and polled) else None
@@ -428,6 +460,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
         if opts.rt is not None:
             steps += rtsetup.apply(opts.rt)
             helpers = [("canlog", logger.native_id)]
+            if recorder is not None:
+                helpers.append(("mcap", recorder.native_id))
+            if live is not None:
+                helpers.append(("live", live.native_id))
             if sim_thread is not None:
                 helpers.insert(0, ("sim", sim_thread.native_id))
             if status is not None:
@@ -458,6 +494,13 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 logger.stop()
             except Exception as exc:  # the run's other files still get written
                 log_error = f"can.log not written ({_why(exc)}, {logger.frames_lost} frames lost)"
+        if recorder is not None:  # after the CAN logger: its last frames come through its tap
+            try:
+                recorder.stop()
+            except Exception as exc:
+                mcap_error = f"{MCAP_NAME} not written ({_why(exc)})"
+        if live is not None:
+            live.stop()
     if run_dir is None:  # failed before anything was started: nothing to write
         _restore_handlers(old_handlers)
         for b in closers:
@@ -480,7 +523,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
     # A full disk must not turn a completed run into a crash: each record is written on
     # its own (atomically: a failed one leaves no temp file), what is missing is listed in
     # summary.json (if that fits) and the result, and the exit code says so.
-    lost = [log_error] if log_error else []
+    lost = [e for e in (log_error, mcap_error) if e]
     try:
         summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
         summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
@@ -489,6 +532,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
         )
         summary["can_log"] = log_error or "can.log"
         summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
+        summary["live"] = live.stats() if live is not None else None
+        summary["live_dropped"] = live.dropped if live is not None else None
         arrays = tel.arrays()
         meta = {
             "schema": TELEMETRY_SCHEMA,
@@ -526,6 +572,16 @@ def run_session(opts: SessionOptions) -> SessionResult:
     res = SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
     res.extras["records_incomplete"] = lost
     return res
+
+
+class _Stopper:
+    """A closer (``shutdown()``) for the live server, on the paths that never reach its stop."""
+
+    def __init__(self, server: Any) -> None:
+        self._server = server
+
+    def shutdown(self) -> None:
+        self._server.stop()
 
 
 def _restore_handlers(old_handlers: dict[int, Any]) -> None:

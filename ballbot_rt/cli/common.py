@@ -302,6 +302,34 @@ def bounded_int(lo: int, hi: int, *, what: str = "an integer") -> Callable[[str]
     return parse
 
 
+MAX_PORT = 65535
+
+
+def parse_live(text: str) -> tuple[str | None, int]:
+    """argparse type of ``--live [ADDR:]PORT``: (address or None, port 1..65535; 0 = any free)."""
+    host, sep, port_text = text.strip().rpartition(":")
+    if len(text) > 300:
+        raise argparse.ArgumentTypeError(f"expected [ADDR:]PORT, got {text[:80]!r}…")
+    host = host.strip("[]") if sep else ""
+    try:
+        port = int(port_text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected [ADDR:]PORT, got {text!r}") from None
+    if not 0 <= port <= MAX_PORT:
+        raise argparse.ArgumentTypeError(f"expected a port 0..{MAX_PORT}, got {text!r}")
+    if sep and not host:
+        raise argparse.ArgumentTypeError(f"expected ADDR:PORT, got {text!r}")
+    return (host or None), port
+
+
+def parse_host(text: str) -> str:
+    """argparse type of ``--live-host``: an address or host name (1–253 characters, no spaces)."""
+    t = text.strip().strip("[]")
+    if not 0 < len(t) <= 253 or any(ch.isspace() or ord(ch) < 32 for ch in t) or "/" in t:
+        raise argparse.ArgumentTypeError(f"expected an address or host name, got {text[:80]!r}")
+    return t
+
+
 def parse_seed(text: str) -> int:
     """argparse type: a simulator seed, 0 ≤ N < 2**32."""
     try:

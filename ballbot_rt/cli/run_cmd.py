@@ -33,6 +33,8 @@ from .common import (
     check_log_dir,
     check_out_path,
     defer_signals,
+    parse_host,
+    parse_live,
     parse_seed,
     phase,
     run_name,
@@ -160,6 +162,29 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
         "--cpu", type=_cpus, metavar="N[,M]", help=f"pin the loop thread to CPUs 0..{MAX_CPU}"
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no status line, no summary")
+    p.add_argument(
+        "--no-mcap",
+        dest="mcap",
+        action="store_false",
+        help="do not write run.mcap (the run for Foxglove / MCAP tools)",
+    )
+    p.add_argument(
+        "--live",
+        nargs="?",
+        type=parse_live,
+        const=(None, 8765),
+        default=None,
+        metavar="[ADDR:]PORT",
+        help="serve the run's channels to the Foxglove app (WebSocket, read-only) while it "
+        "runs; port 0..65535 (0: any free), default 8765, on 127.0.0.1 unless ADDR or "
+        "--live-host is given",
+    )
+    p.add_argument(
+        "--live-host",
+        type=parse_host,
+        metavar="ADDR",
+        help="--live: listen on ADDR (e.g. 0.0.0.0 for every interface) instead of 127.0.0.1",
+    )
     p.add_argument(
         "--feedforward",
         action=argparse.BooleanOptionalAction,
@@ -323,6 +348,8 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
         run_name=name,
         rt=rt,
         status=sys.stderr if tty else None,
+        mcap=args.mcap,
+        live=_live_address(args),
     )
     res = run_session(opts)
     with defer_signals():  # the run is over: report it completely
@@ -337,6 +364,18 @@ def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
             code = "" if res.exit_code == EXIT_FAULT else f" (exit {EXIT_RECORDS_INCOMPLETE})"
             print(f"warning: records incomplete{code}: {'; '.join(lost)}", file=sys.stderr)
     return res.exit_code
+
+
+def _live_address(args: argparse.Namespace) -> tuple[str, int] | None:
+    """(host, port) of ``--live`` / ``--live-host``; localhost unless an address is given."""
+    if args.live is None:
+        if args.live_host is not None:
+            raise UsageError("--live-host needs --live")
+        return None
+    host, port = args.live
+    if host is not None and args.live_host is not None and host != args.live_host:
+        raise UsageError(f"--live {host}:{port} and --live-host {args.live_host} disagree")
+    return (args.live_host or host or "127.0.0.1", port)
 
 
 def _check_telemetry_size(spec: Any, cfg: Any, mode: str) -> None:

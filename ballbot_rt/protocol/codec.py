@@ -128,6 +128,50 @@ class MessageCodec:
 
     # -- helpers off the hot path (fault injection, tools, tests) -------------------------
 
+    def decode_array(self, frames: Any) -> tuple[Any, ...]:
+        """:meth:`decode` of many frames at once (off the loop thread: the run recorder).
+
+        ``frames``: uint8 array (N, dlc). Returns arrays in ``decode``'s order —
+        ``crc_ok`` (bool), ``counter``, ``sender``, then each payload signal (int64 for
+        integer signals, float64 ``raw * scale + offset`` else): element i equals
+        ``decode(frames[i])`` (tests/protocol/test_codec_array.py).
+        """
+        import numpy as np
+
+        a = np.asarray(frames, dtype=np.uint8)
+        if a.ndim != 2 or a.shape[1] != self.dlc:
+            raise ProtocolError(f"{self.name}: expected frames of shape (N, {self.dlc})")
+        table = np.array(_crc.TABLE, dtype=np.uint8)
+        reg = np.full(len(a), self.crc_start, dtype=np.uint8)
+        for j in range(1, self.dlc):
+            reg = table[reg ^ a[:, j]]
+        crc_ok = (reg ^ np.uint8(_crc.XOROUT)) == a[:, 0]
+        word = np.zeros(len(a), dtype=np.uint64)
+        for j in range(self.dlc):
+            word |= a[:, j].astype(np.uint64) << np.uint64(8 * j)
+
+        def field(start: int, length: int, signed: bool) -> Any:
+            raw = ((word >> np.uint64(start)) & np.uint64((1 << length) - 1)).astype(np.int64)
+            if signed:
+                half = 1 << (length - 1)
+                raw = (raw ^ half) - half
+            return raw
+
+        out: list[Any] = [crc_ok]
+        for name in ("Counter", "Sender"):
+            start, length = _HEADER_LAYOUT[name]
+            out.append(field(start, length, False))
+        for s in self.signals:
+            raw = field(s.start_bit, s.length_bits, s.signed)
+            if s.is_integer:
+                out.append(raw)
+            elif s.offset == 0:
+                out.append(raw * s.scale)
+            else:
+                out.append(raw * s.scale + s.offset)
+        return tuple(out)
+
+
     def crc(self, data: bytes | bytearray) -> int:
         """The E2E CRC that byte 0 of ``data`` should hold."""
         return _crc.e2e_crc(self.data_id, data[1 : self.dlc])

@@ -185,7 +185,9 @@ class CanLogger:
 
     BATCH_S = 0.05
 
-    def __init__(self, bus: Any, path: Path, channel_name: str) -> None:
+    def __init__(
+        self, bus: Any, path: Path, channel_name: str, *, tap: list[Any] | None = None
+    ) -> None:
         import can
 
         self.path = path
@@ -201,6 +203,8 @@ class CanLogger:
             raise
         self.frames = 0
         self.frames_lost = 0
+        # run.mcap's recorder (docs/DESIGN.md §6.7) takes the frames from here: one append
+        self._tap = tap
         self._stop = threading.Event()
         self._error: BaseException | None = None  # reading the bus failed
         self.write_error: OSError | None = None  # writing the file failed (e.g. ENOSPC)
@@ -215,7 +219,10 @@ class CanLogger:
     def _pump(self) -> None:
         """Write (or, after a write error, count as lost) every frame queued on the handle."""
         recv = self._bus.recv
+        tap = self._tap
         while (msg := recv(0.0)) is not None:
+            if tap is not None:
+                tap.append(msg)
             if self.write_error is not None:
                 self.frames_lost += 1
                 continue

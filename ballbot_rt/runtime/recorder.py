@@ -1,0 +1,555 @@
+"""``run.mcap``: the run for Foxglove and other MCAP tools, written off the loop thread (docs/DESIGN.md §6.7).
+
+:class:`McapRecorder` is a non-RT thread like :class:`~.telemetry.CanLogger`: every
+``BATCH_S`` it reads the telemetry rows the loop has recorded since (the loop only
+publishes ``Telemetry.n``; rows below it are complete) and the CAN frames the CAN
+logger's thread handed over (``CanLogger(tap=…)``: one list append per frame), encodes
+them for many rows at once (:mod:`.pbfixed`), writes chunks of ``CHUNK_CYCLES`` cycles
+(:mod:`.mcapfile`) and hands the same messages to optional sinks (the live view,
+:mod:`ballbot_rt.app.live`). The loop never waits for it and allocates nothing for it.
+
+Times: every message's log and publish time is the loop's time of the cycle it belongs
+to (``telemetry.t`` in ns: simulated time in lockstep, so two lockstep runs give the same
+file byte for byte). A CAN frame belongs to the cycle of the last SYNC before it on the
+bus (frames before the first SYNC: cycle 0).
+
+Channels (schemas in docs/DESIGN.md §6.7): ``/robot/state`` (one per cycle, the
+telemetry columns but the timing ones — generated from
+:data:`~.telemetry.SCALAR_COLUMNS` / :data:`~.telemetry.PLANE_COLUMNS`, so a new column
+appears here by name), ``/loop/timing`` (one per cycle), ``/tf`` (``foxglove.FrameTransform``
+world → base_link per cycle), ``/plan`` (once), ``/plan/path`` (``foxglove.PosesInFrame``,
+at TRACK start), ``/log`` (``foxglove.Log``: state changes, the FAULT, overruns, ESTOP
+frames), ``/can/raw`` (every frame) and ``/can/<MESSAGE>`` (every frame of that DBC
+message, decoded with :meth:`~ballbot_rt.protocol.codec.MessageCodec.decode_array`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..fileio import StagedFile
+from ..protocol.codec import Codec
+from .mcapfile import Block, McapBlockWriter
+from .pbfixed import FieldDef, FixedLayout, file_descriptor_set, packed_doubles
+from .states import State
+from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, Telemetry
+
+MCAP_NAME = "run.mcap"
+PROFILE = ""  # no ROS profile: protobuf channels with self-describing schemas
+LIBRARY = "ballbot_rt run.mcap/1"
+TIMING_COLUMNS = ("lateness_ns", "collect_ns", "compute_ns", "skipped_periods")
+FRAME_WORLD, FRAME_BASE = "world", "base_link"
+PLAN_PATH_POSES_MAX = 1000  # /plan/path: at most this many poses (the plan decimated)
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One channel as MCAP and the Foxglove WebSocket protocol describe it."""
+
+    id: int
+    topic: str
+    schema_name: str
+    schema_encoding: str  # "protobuf"
+    schema_data: bytes  # FileDescriptorSet
+    message_encoding: str = "protobuf"
+
+
+def _proto_type(dtype: str) -> tuple[str, str]:
+    """(FixedLayout kind, proto type) of a telemetry column dtype."""
+    d = np.dtype(dtype)
+    if d.kind == "f" or d.itemsize > 4:  # f8, and i8 ns columns (exact below 2**53)
+        return "double", "double"
+    return "sfixed32", "sfixed32"
+
+
+def _flat_message(full_name: str, columns: Sequence[tuple[str, str]]) -> tuple[FixedLayout, bytes]:
+    """Layout and schema of a flat message with one field per (key, dtype), numbered 1, 2, …"""
+    layout = FixedLayout()
+    fields = []
+    for i, (key, dtype) in enumerate(columns, start=1):
+        kind, ptype = _proto_type(dtype)
+        getattr(layout, kind)(i, key)
+        fields.append(FieldDef(key, i, ptype))
+    return layout, file_descriptor_set(full_name, fields)
+
+
+def state_columns() -> list[tuple[str, str]]:
+    """``/robot/state`` fields: (telemetry column, dtype) — every column but the timing ones."""
+    cols = [(k, d) for k, (d, _) in SCALAR_COLUMNS.items() if k not in TIMING_COLUMNS]
+    cols += [(f"{k}_{ax}", d) for k, (d, _) in PLANE_COLUMNS.items() for ax in ("x", "y")]
+    return cols
+
+
+def timing_columns() -> list[tuple[str, str]]:
+    """``/loop/timing`` fields: ``t`` and the timing columns."""
+    return [("t", "f8")] + [(k, SCALAR_COLUMNS[k][0]) for k in TIMING_COLUMNS]
+
+
+def _frame_transform_layout() -> FixedLayout:
+    ts = FixedLayout().varint_padded(1, "sec").varint_padded(2, "nsec")
+    vec = FixedLayout().double(1, "tx").double(2, "ty").double(3, "tz")
+    quat = FixedLayout().double(1, "qx").double(2, "qy").double(3, "qz").double(4, "qw")
+    return (
+        FixedLayout()
+        .message(1, ts)
+        .constant(2, FRAME_WORLD.encode())
+        .constant(3, FRAME_BASE.encode())
+        .message(4, vec)
+        .message(5, quat)
+    )
+
+
+def tilt_quaternion(phi_x: np.ndarray, phi_y: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(x, y, z, w) of the body's orientation from the tilts, yaw 0 (docs/DESIGN.md §6.7).
+
+    φ_x leans the body towards +x (a rotation +φ_x about y), φ_y towards +y (−φ_y about
+    x); q = q_y(φ_x) ⊗ q_x(−φ_y).
+    """
+    sy, cy = np.sin(0.5 * phi_x), np.cos(0.5 * phi_x)
+    sx, cx = np.sin(-0.5 * phi_y), np.cos(-0.5 * phi_y)
+    return cy * sx, cx * sy, -sy * sx, cy * cx
+
+
+CAN_RAW_SCHEMA = "ballbot.CanFrame"
+CAN_RAW_FIELDS = (
+    FieldDef("id", 1, "fixed32"),
+    FieldDef("data", 2, "bytes"),
+    FieldDef("cycle", 3, "fixed32"),
+)
+
+
+def _can_raw_layout(dlc: int) -> FixedLayout:
+    return FixedLayout().fixed32(1, "id").raw_bytes(2, "data", dlc).fixed32(3, "cycle")
+
+
+class McapRecorder:
+    """``run.mcap`` from the telemetry rows and the CAN frames, on its own thread."""
+
+    BATCH_S = 0.05
+    CHUNK_CYCLES = 500  # one chunk per 500 cycles (1 s at 500 Hz)
+
+    def __init__(
+        self,
+        path: Path | None,
+        tel: Telemetry,
+        codec: Codec,
+        *,
+        rate_hz: float,
+        r_ball_m: float,
+        plan: Any = None,
+        fault_text: Callable[[], str] = lambda: "",
+        sinks: Sequence[Callable[[list[Block]], None]] = (),
+    ) -> None:
+        from foxglove.messages import FrameTransform, Log, PosesInFrame
+
+        self.path = path
+        self._tel = tel
+        self._codec = codec
+        self._period_ns = round(1e9 / rate_hz)
+        self._r_ball_m = r_ball_m
+        self._plan = plan
+        self._fault_text = fault_text
+        self._sinks = list(sinks)
+        self.frames: list[Any] = []  # the CAN logger thread appends every frame (CanLogger tap)
+        self.channels: list[ChannelInfo] = []
+        self.messages = 0
+        self.write_error: OSError | None = None
+        self._error: BaseException | None = None
+        self._staged: StagedFile | None = None
+        self._fh: Any = None
+        self._writer: McapBlockWriter | None = None
+        if path is not None:
+            self._staged = StagedFile(path)
+            try:
+                self._fh = open(self._staged.tmp, "wb")  # noqa: SIM115 — closed by stop()
+                self._writer = McapBlockWriter(self._fh, library=LIBRARY, profile=PROFILE)
+            except BaseException:
+                self._discard()
+                raise
+
+        def schema_of(cls: Any) -> tuple[str, str, bytes]:
+            s = cls.get_schema()
+            return s.name, s.encoding, bytes(s.data)
+
+        self._state_layout, state_schema = _flat_message("ballbot.RobotState", state_columns())
+        self._timing_layout, timing_schema = _flat_message("ballbot.LoopTiming", timing_columns())
+        self._tf_layout = _frame_transform_layout()
+        self.ch_state = self._channel("/robot/state", ("ballbot.RobotState", "protobuf", state_schema))
+        self.ch_timing = self._channel("/loop/timing", ("ballbot.LoopTiming", "protobuf", timing_schema))
+        self.ch_tf = self._channel("/tf", schema_of(FrameTransform))
+        self.ch_log = self._channel("/log", schema_of(Log))
+        self.ch_plan = self._channel("/plan", ("ballbot.Plan", "protobuf", _plan_schema()))
+        self.ch_path = self._channel("/plan/path", schema_of(PosesInFrame))
+        self.ch_raw = self._channel(
+            "/can/raw",
+            (CAN_RAW_SCHEMA, "protobuf", file_descriptor_set(CAN_RAW_SCHEMA, CAN_RAW_FIELDS)),
+        )
+        self._raw_layouts = {d: _can_raw_layout(d) for d in range(9)}
+        self._decoders: dict[int, tuple[Any, int, FixedLayout, tuple[str, ...]]] = {}
+        for mc in codec:
+            keys = ("crc_ok", "counter", "sender", *mc.signal_names)
+            layout = FixedLayout()
+            fields = []
+            for i, key in enumerate(keys, start=1):
+                spec = mc.signals[i - 4] if i > 3 else None
+                if spec is None or (spec.is_integer and spec.length_bits <= 31):
+                    layout.sfixed32(i, key)
+                    fields.append(FieldDef(key, i, "sfixed32"))
+                else:
+                    layout.double(i, key)
+                    fields.append(FieldDef(key, i, "double"))
+            name = f"ballbot.can.{mc.name}"
+            ch = self._channel(f"/can/{mc.name}", (name, "protobuf", file_descriptor_set(name, fields)))
+            self._decoders[mc.frame_id] = (mc, ch, layout, keys)
+        self._sync_id = codec["SYNC"].frame_id
+        self._estop = codec["ESTOP"] if "ESTOP" in codec else None
+        self._seq: dict[int, int] = {c.id: 0 for c in self.channels}
+        self._syncs = 0  # SYNC frames seen
+        self._done = 0  # cycles processed
+        self._last_state: int | None = None
+        self._pending: list[Block] = []
+        self._next_chunk = self.CHUNK_CYCLES
+        # CAN frames taken from the tap but not processed yet (their cycle is not complete)
+        self._f_id = np.zeros(0, np.int64)
+        self._f_dlc = np.zeros(0, np.int64)
+        self._f_data = np.zeros((0, 8), np.uint8)
+        self._f_cycle = np.zeros(0, np.int64)
+        self._emit(self._plan_blocks())
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ballbot-mcap", daemon=True)
+        self._thread.start()
+
+    # --- set-up -------------------------------------------------------------------------
+
+    def _channel(self, topic: str, schema: tuple[str, str, bytes]) -> int:
+        name, encoding, data = schema
+        cid = len(self.channels) + 1
+        if self._writer is not None:
+            sid = self._writer.add_schema(name, encoding, data)
+            got = self._writer.add_channel(topic, "protobuf", sid, {})
+            assert got == cid
+        self.channels.append(ChannelInfo(cid, topic, name, encoding, data))
+        return cid
+
+    @property
+    def native_id(self) -> int | None:
+        """OS thread id of the recorder thread."""
+        return self._thread.native_id
+
+    def add_sink(self, sink: Callable[[list[Block]], None]) -> None:
+        """Also hand every new block to ``sink`` (the live view); never blocks the recorder."""
+        self._sinks.append(sink)
+
+    # --- the thread -----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.wait(self.BATCH_S):
+                self._step(final=False)
+        except BaseException as exc:  # reported by stop(); the loop never depends on it
+            self._error = exc
+
+    def stop(self) -> None:
+        """Stop the thread, record what is left, finish and move ``run.mcap`` into place.
+
+        Raises (after removing the temp file) if the file could not be written completely.
+        """
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+        try:
+            if self._error is not None:
+                raise self._error
+            self._step(final=True)
+            if self.write_error is not None:
+                raise self.write_error
+            if self._writer is not None:
+                self._write_chunk(self._pending)
+                self._pending = []
+                self._writer.finish()
+                self._fh.close()
+                assert self._staged is not None
+                self._staged.commit()
+                self._writer = None
+        except BaseException:
+            self._discard()
+            raise
+
+    def _discard(self) -> None:
+        self._writer = None
+        if self._fh is not None:
+            with contextlib.suppress(Exception):
+                self._fh.close()
+        if self._staged is not None:
+            self._staged.discard()
+
+    # --- one batch --------------------------------------------------------------------------
+
+    def _take_frames(self) -> None:
+        """Move the frames the CAN logger handed over into arrays, each with its cycle."""
+        frames = self.frames
+        n = len(frames)
+        if n == 0:
+            return
+        msgs = frames[:n]
+        del frames[:n]  # the logger thread may append meanwhile: only the first n go
+        ids = np.fromiter((m.arbitration_id for m in msgs), np.int64, n)
+        dlc = np.fromiter((m.dlc for m in msgs), np.int64, n)
+        buf = np.frombuffer(b"".join([m.data for m in msgs]), dtype=np.uint8)
+        dlc = np.minimum(dlc, 8)
+        starts = np.concatenate(([0], np.cumsum(dlc)[:-1]))
+        data = np.zeros((n, 8), np.uint8)
+        col = np.arange(8)
+        mask = col < dlc[:, None]
+        pos = starts[:, None] + col
+        data[mask] = buf[pos[mask]] if buf.size else 0
+        is_sync = ids == self._sync_id
+        cycle = np.maximum(self._syncs + np.cumsum(is_sync) - 1, 0)
+        self._syncs += int(is_sync.sum())
+        self._f_id = np.concatenate((self._f_id, ids))
+        self._f_dlc = np.concatenate((self._f_dlc, dlc))
+        self._f_data = np.concatenate((self._f_data, data))
+        self._f_cycle = np.concatenate((self._f_cycle, cycle))
+
+    def _step(self, *, final: bool) -> None:
+        n = self._tel.n  # rows below n are complete
+        self._take_frames()
+        # a cycle is complete when its row is recorded and the next SYNC is on the bus
+        ready = max(n, self._syncs) if final else min(n, self._syncs - 1)
+        if ready <= self._done and not (final and len(self._f_id)):
+            return
+        blocks = self._rows(self._done, min(ready, n)) if ready > self._done else []
+        blocks += self._can(ready if not final else None)
+        self._done = max(self._done, ready)
+        self._emit(blocks)
+
+    def _emit(self, blocks: list[Block]) -> None:
+        blocks = [b for b in blocks if len(b)]
+        if not blocks:
+            return
+        self.messages += sum(len(b) for b in blocks)
+        for sink in self._sinks:
+            sink(blocks)
+        if self._writer is None:
+            return
+        self._pending += blocks
+        while self._done >= self._next_chunk:
+            head, tail = [], []
+            for b in self._pending:
+                h, t = b.split(self._next_chunk)
+                head.append(h)
+                tail.append(t)
+            self._write_chunk(head)
+            self._pending = [b for b in tail if len(b)]
+            self._next_chunk += self.CHUNK_CYCLES
+
+    def _write_chunk(self, blocks: list[Block]) -> None:
+        if self._writer is None or self.write_error is not None:
+            return
+        try:
+            self._writer.write_chunk(blocks)
+        except OSError as exc:  # a full disk: drop the file, the run goes on
+            self.write_error = exc
+            self._discard()
+
+    def _block(self, channel: int, data: np.ndarray, t_ns: np.ndarray, cycle: np.ndarray) -> Block:
+        n = len(data)
+        s = self._seq[channel]
+        self._seq[channel] = s + n
+        seq = (np.arange(s, s + n, dtype=np.int64) & 0xFFFFFFFF).astype(np.uint32)
+        return Block(channel, data, t_ns.astype(np.int64), seq, cycle.astype(np.int64))
+
+    def _cycle_time_ns(self, cycle: np.ndarray) -> np.ndarray:
+        """Log time of each cycle: telemetry ``t`` (cycles after the last row: + periods)."""
+        n = self._tel.n
+        t = self._tel.column("t")
+        if n == 0:
+            return cycle * self._period_ns
+        t_ns = np.rint(t[np.minimum(cycle, n - 1)] * 1e9).astype(np.int64)
+        return t_ns + np.maximum(cycle - (n - 1), 0) * self._period_ns
+
+    def _rows(self, a: int, b: int) -> list[Block]:
+        """Blocks of rows [a, b): state, timing, transform, and the log events among them."""
+        if b <= a:
+            return []
+        tel = self._tel
+        n = b - a
+        cols = {k: tel.column(k)[a:b] for k in tel.views}
+        cycle = np.arange(a, b, dtype=np.int64)
+        t_ns = np.rint(cols["t"] * 1e9).astype(np.int64)
+        out = [
+            self._block(self.ch_state, self._state_layout.encode(n, cols), t_ns, cycle),
+            self._block(self.ch_timing, self._timing_layout.encode(n, cols), t_ns, cycle),
+        ]
+        qx, qy, qz, qw = tilt_quaternion(cols["phi_x"], cols["phi_y"])
+        tf = {
+            "sec": t_ns // 1_000_000_000,
+            "nsec": t_ns % 1_000_000_000,
+            "tx": cols["pos_x"],
+            "ty": cols["pos_y"],
+            "tz": np.full(n, self._r_ball_m),
+            "qx": qx,
+            "qy": qy,
+            "qz": qz,
+            "qw": qw,
+        }
+        out.append(self._block(self.ch_tf, self._tf_layout.encode(n, tf), t_ns, cycle))
+        out += self._events(a, cols, t_ns)
+        return out
+
+    def _log(self, t_ns: int, cycle: int, level: str, text: str) -> Block:
+        from foxglove.messages import Log, LogLevel, Timestamp
+
+        msg = Log(
+            timestamp=Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000),
+            level=getattr(LogLevel, level),
+            message=text,
+            name="ballbot_rt",
+        )
+        data = np.frombuffer(msg.encode(), dtype=np.uint8).reshape(1, -1)
+        return self._block(self.ch_log, data, np.array([t_ns]), np.array([cycle]))
+
+    def _events(self, a: int, cols: dict[str, np.ndarray], t_ns: np.ndarray) -> list[Block]:
+        """``/log``: state changes (the FAULT with its reason), overruns; ``/plan/path`` at TRACK."""
+        state = cols["state"].astype(np.int64)
+        prev = np.empty_like(state)
+        prev[0] = -1 if self._last_state is None else self._last_state
+        prev[1:] = state[:-1]
+        self._last_state = int(state[-1])
+        out = []
+        for i in np.flatnonzero(state != prev):
+            new = State(int(state[i]))
+            k = a + int(i)
+            t = int(t_ns[i])
+            if new is State.FAULT:
+                out.append(self._log(t, k, "Error", f"FAULT at cycle {k}: {self._fault_text()}"))
+            else:
+                old = f"{State(int(prev[i])).name} → " if prev[i] >= 0 else ""
+                out.append(self._log(t, k, "Info", f"state {old}{new.name}"))
+            if new is State.TRACK:
+                out += self._path_block(t, k, cols["pos_ref_x"][i], cols["pos_ref_y"][i])
+        for i in np.flatnonzero(cols["skipped_periods"] > 0):
+            k = a + int(i)
+            skipped = int(cols["skipped_periods"][i])
+            out.append(self._log(int(t_ns[i]), k, "Warning", f"overrun at cycle {k}: {skipped} period(s) skipped"))
+        return out
+
+    def _can(self, ready: int | None) -> list[Block]:
+        """Blocks of the frames of cycles < ``ready`` (None: all): raw, decoded, ESTOP log."""
+        if ready is None:
+            take = len(self._f_id)
+        else:
+            take = int(np.searchsorted(self._f_cycle, ready, side="left"))
+        if take == 0:
+            return []
+        ids, dlc = self._f_id[:take], self._f_dlc[:take]
+        data, cycle = self._f_data[:take], self._f_cycle[:take]
+        self._f_id, self._f_dlc = self._f_id[take:], self._f_dlc[take:]
+        self._f_data, self._f_cycle = self._f_data[take:], self._f_cycle[take:]
+        t_ns = self._cycle_time_ns(cycle)
+        out = []
+        # /can/raw: one block per DLC; sequence = the frame's index on the bus
+        base = self._seq[self.ch_raw]
+        self._seq[self.ch_raw] = base + take
+        seq_all = np.arange(base, base + take, dtype=np.int64)
+        for d in np.unique(dlc):
+            idx = np.flatnonzero(dlc == d)
+            enc = self._raw_layouts[int(d)].encode(
+                len(idx), {"id": ids[idx], "data": data[idx, : int(d)], "cycle": cycle[idx]}
+            )
+            out.append(
+                Block(self.ch_raw, enc, t_ns[idx], (seq_all[idx] & 0xFFFFFFFF).astype(np.uint32), cycle[idx])
+            )
+        for fid in np.unique(ids):
+            dec = self._decoders.get(int(fid))
+            if dec is None:
+                continue
+            mc, ch, layout, keys = dec
+            idx = np.flatnonzero((ids == fid) & (dlc == mc.dlc))
+            if not len(idx):
+                continue
+            values = mc.decode_array(data[idx, : mc.dlc])
+            enc = layout.encode(len(idx), dict(zip(keys, values, strict=True)))
+            out.append(self._block(ch, enc, t_ns[idx], cycle[idx]))
+            if self._estop is not None and mc is self._estop:
+                r = 3 + mc.signal_names.index("Reason") if "Reason" in mc.signal_names else None
+                reasons = mc.signals[r - 3].choices or {} if r is not None else {}
+                for j, i in enumerate(idx):
+                    code = int(values[r][j]) if r is not None else -1
+                    why = reasons.get(code, str(code))
+                    out.append(
+                        self._log(int(t_ns[i]), int(cycle[i]), "Warning",
+                                  f"ESTOP from node {int(values[2][j])}: {why}")
+                    )  # fmt: skip
+        return out
+
+    # --- the plan ---------------------------------------------------------------------------
+
+    def _plan_blocks(self) -> list[Block]:
+        """``/plan`` once at t = 0: the plan table (docs/DESIGN.md §6.1 columns)."""
+        plan = self._plan
+        if plan is None:
+            return []
+        body = b"".join(
+            packed_doubles(i, arr)
+            for i, arr in enumerate(_plan_arrays(plan), start=1)
+        )
+        data = np.frombuffer(body, dtype=np.uint8).reshape(1, -1)
+        return [self._block(self.ch_plan, data, np.zeros(1), np.zeros(1))]
+
+    def _path_block(self, t_ns: int, cycle: int, x0: float, y0: float) -> list[Block]:
+        """``/plan/path`` when TRACK begins: the plan's floor path from where it starts."""
+        from foxglove.messages import Pose, PosesInFrame, Quaternion, Timestamp, Vector3
+
+        plan = self._plan
+        if plan is None:
+            return []
+        step = max(1, math.ceil(len(plan.t) / PLAN_PATH_POSES_MAX))
+        pos = np.asarray(plan.pos)[::step]
+        if (len(plan.t) - 1) % step:
+            pos = np.vstack((pos, np.asarray(plan.pos)[-1:]))
+        poses = [
+            Pose(
+                position=Vector3(x=float(x0 + p[0]), y=float(y0 + p[1]), z=self._r_ball_m),
+                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+            )
+            for p in pos
+        ]
+        msg = PosesInFrame(
+            timestamp=Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000),
+            frame_id=FRAME_WORLD,
+            poses=poses,
+        )
+        data = np.frombuffer(msg.encode(), dtype=np.uint8).reshape(1, -1)
+        return [self._block(self.ch_path, data, np.array([t_ns]), np.array([cycle]))]
+
+
+PLAN_FIELDS = (
+    "t", "phi_x", "phi_y", "dphi_x", "dphi_y", "theta_x", "theta_y", "dtheta_x", "dtheta_y",
+    "pos_x", "pos_y", "vel_x", "vel_y", "tau_ff_x", "tau_ff_y",
+)  # fmt: skip
+
+
+def _plan_arrays(plan: Any) -> list[np.ndarray]:
+    out = []
+    for name in PLAN_FIELDS:
+        if name == "t":
+            out.append(np.asarray(plan.t))
+        else:
+            col, _, ax = name.rpartition("_")
+            out.append(np.asarray(getattr(plan, col))[:, "xy".index(ax)])
+    return out
+
+
+def _plan_schema() -> bytes:
+    return file_descriptor_set(
+        "ballbot.Plan",
+        [FieldDef(n, i, "double", repeated=True) for i, n in enumerate(PLAN_FIELDS, start=1)],
+    )

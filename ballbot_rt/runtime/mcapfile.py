@@ -9,8 +9,8 @@ numpy, a handful of array operations per block. The file layout follows the MCAP
 (magic, Header, Schema and Channel records, Chunks each followed by their MessageIndex
 records, DataEnd, a summary section with the Schemas, Channels, Statistics and ChunkIndex
 records and their SummaryOffsets, Footer, magic); the non-bulk records are written with
-the ``mcap`` package's record classes. Chunks are zstd-compressed (zstandard releases the
-GIL while compressing).
+the ``mcap`` package's record classes. Chunks are lz4-compressed (lz4 releases the
+GIL while compressing) — lz4: a third faster than zstd at level 1, files ~1.5× larger.
 
 Within a chunk the records are grouped by channel (then by size), in time order inside a
 group; each channel's MessageIndex lists its messages by log time — MCAP readers use the
@@ -22,7 +22,7 @@ from __future__ import annotations
 import struct
 import zlib
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -67,16 +67,15 @@ class Block:
 
 
 def _message_dtype(size: int) -> np.dtype:
+    """A Message record of ``size`` data bytes: the constant head (opcode, record length,
+    channel — one 11-byte field, written once per block), sequence, (log, publish) time."""
     dt = _MSG_DTYPE_CACHE.get(size)
     if dt is None:
         dt = np.dtype(
             [
-                ("op", "u1"),
-                ("length", "<u8"),
-                ("channel", "<u2"),
+                ("head", "V11"),
                 ("sequence", "<u4"),
-                ("log_time", "<u8"),
-                ("publish_time", "<u8"),
+                ("times", "<u8", (2,)),
                 ("data", "u1", (size,)),
             ]
         )
@@ -88,11 +87,20 @@ def _message_dtype(size: int) -> np.dtype:
 class McapBlockWriter:
     """Writes an MCAP file from :class:`Block` chunks (schemas and channels first)."""
 
-    def __init__(self, fh: BinaryIO, *, library: str, profile: str = "", zstd_level: int = 1):
-        import zstandard
-
+    def __init__(self, fh: BinaryIO, *, library: str, profile: str = "", compression: str = "lz4"):
         self._fh = fh
-        self._zstd = zstandard.ZstdCompressor(level=zstd_level) if zstd_level else None
+        self._compression = compression
+        self._compress: Any = None
+        if compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        elif compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor(level=1).compress
+        elif compression:
+            raise ValueError(f"unknown MCAP compression {compression!r}")
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -144,40 +152,40 @@ class McapBlockWriter:
             return
         # grouped by channel, then size; a stable sort keeps each group's time order
         blocks.sort(key=lambda b: (b.channel_id, b.data.shape[1]))
-        parts: list[bytes] = []
+        total = sum(len(b) * (_MSG_HEADER + b.data.shape[1]) for b in blocks)
+        buf = np.empty(total, dtype=np.uint8)  # the chunk's records, written in place
         offset = 0
         index_times: dict[int, list[np.ndarray]] = {}
         index_offsets: dict[int, list[np.ndarray]] = {}
         for b in blocks:
             n, size = b.data.shape
-            rec = np.empty(n, dtype=_message_dtype(size))
-            rec["op"] = int(Opcode.MESSAGE)
-            rec["length"] = 2 + 4 + 8 + 8 + size
-            rec["channel"] = b.channel_id
+            step = _MSG_HEADER + size
+            rec = buf[offset : offset + n * step].view(_message_dtype(size))
+            rec["head"] = np.void(
+                struct.pack("<BQH", int(Opcode.MESSAGE), 2 + 4 + 8 + 8 + size, b.channel_id)
+            )
             rec["sequence"] = b.sequence
-            rec["log_time"] = b.log_time_ns
-            rec["publish_time"] = b.log_time_ns
+            rec["times"] = b.log_time_ns[:, None]  # publish time = log time
             rec["data"] = b.data
-            parts.append(rec.tobytes())
             index_times.setdefault(b.channel_id, []).append(b.log_time_ns)
             index_offsets.setdefault(b.channel_id, []).append(
-                offset + np.arange(n, dtype=np.int64) * (_MSG_HEADER + size)
+                np.arange(offset, offset + n * step, step, dtype=np.int64)
             )
-            offset += n * (_MSG_HEADER + size)
+            offset += n * step
             self._counts[b.channel_id] += n
             self._messages += n
-        records = b"".join(parts)
+        records = memoryview(buf)
         t_min = min(int(b.log_time_ns.min()) for b in blocks)
         t_max = max(int(b.log_time_ns.max()) for b in blocks)
         self._start_ns = t_min if self._start_ns is None else min(self._start_ns, t_min)
         self._end_ns = max(self._end_ns, t_max)
-        compressed = self._zstd.compress(records) if self._zstd is not None else records
+        compressed = self._compress(records) if self._compress is not None else bytes(records)
         chunk = Chunk(
             message_start_time=t_min,
             message_end_time=t_max,
             uncompressed_size=len(records),
             uncompressed_crc=zlib.crc32(records),
-            compression="zstd" if self._zstd is not None else "",
+            compression=self._compression,
             data=compressed,
         )
         rb = RecordBuilder()
@@ -192,10 +200,12 @@ class McapBlockWriter:
         for ch in sorted(index_times):
             times = np.concatenate(index_times[ch])
             offs = np.concatenate(index_offsets[ch])
-            order = np.argsort(times, kind="stable")
             pairs = np.empty((len(times), 2), dtype="<u8")
-            pairs[:, 0] = times[order]
-            pairs[:, 1] = offs[order]
+            if len(times) > 1 and (np.diff(times) < 0).any():
+                order = np.argsort(times, kind="stable")
+                times, offs = times[order], offs[order]
+            pairs[:, 0] = times
+            pairs[:, 1] = offs
             body = pairs.tobytes()
             rec = (
                 struct.pack("<BQHI", int(Opcode.MESSAGE_INDEX), 2 + 4 + len(body), ch, len(body))

@@ -82,6 +82,7 @@ class FixedLayout:
     def __init__(self) -> None:
         self._tmpl = bytearray()
         self.slots: list[_Slot] = []
+        self._cache: tuple[int, np.dtype, np.ndarray] | None = None
 
     @property
     def size(self) -> int:
@@ -132,30 +133,43 @@ class FixedLayout:
         self.slots += [_Slot(prefix + s.key, base + s.offset, s.kind, s.width) for s in sub.slots]
         return self
 
+    def _dtypes(self) -> tuple[np.dtype, np.ndarray]:
+        """A structured dtype over the message bytes (one field per slot) and the template."""
+        if getattr(self, "_cache", None) is None or self._cache[0] != len(self.slots):
+            fmt = {"f8": "<f8", "i4": "<i4", "u4": "<u4"}
+            dt = np.dtype(
+                {
+                    "names": [f"s{i}" for i in range(len(self.slots))],
+                    "formats": [fmt.get(s.kind, ("u1", (s.width,))) for s in self.slots],
+                    "offsets": [s.offset for s in self.slots],
+                    "itemsize": self.size,
+                }
+            )
+            tmpl = np.frombuffer(bytes(self._tmpl), dtype=np.uint8).copy()
+            self._cache = (len(self.slots), dt, tmpl)
+        return self._cache[1], self._cache[2]
+
     def encode(self, n: int, columns: Mapping[str, np.ndarray]) -> np.ndarray:
         """N messages as an (N, size) uint8 array; ``columns[key]`` has N values per slot."""
+        dt, tmpl = self._dtypes()
         out = np.empty((n, self.size), dtype=np.uint8)
-        out[:] = np.frombuffer(bytes(self._tmpl), dtype=np.uint8)
+        out[:] = tmpl
         if n == 0:
             return out
-        for s in self.slots:
+        rec = out.view(dt).reshape(n)  # field assignment casts straight into the bytes
+        for i, s in enumerate(self.slots):
             v = columns[s.key]
-            dst = out[:, s.offset : s.offset + s.width]
-            if s.kind == "f8":
-                dst[:] = np.asarray(v, dtype="<f8").reshape(n, 1).view(np.uint8)
-            elif s.kind == "i4":
-                dst[:] = np.asarray(v, dtype="<i4").reshape(n, 1).view(np.uint8)
-            elif s.kind == "u4":
-                dst[:] = np.asarray(v, dtype="<u4").reshape(n, 1).view(np.uint8)
-            elif s.kind == "v5":
+            name = f"s{i}"
+            if s.kind == "v5":
                 u = np.asarray(v, dtype=np.int64)
                 if (u < 0).any() or (u >= 1 << 35).any():
                     raise ValueError(f"{s.key}: padded varint out of range")
-                for i in range(VARINT_WIDTH):
-                    b = (u >> (7 * i)) & 0x7F
-                    dst[:, i] = b | 0x80 if i < VARINT_WIDTH - 1 else b
-            else:  # raw
-                dst[:] = v
+                dst = out[:, s.offset : s.offset + s.width]
+                for j in range(VARINT_WIDTH):
+                    b = (u >> (7 * j)) & 0x7F
+                    dst[:, j] = b | 0x80 if j < VARINT_WIDTH - 1 else b
+            else:
+                rec[name] = v
         return out
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import operator
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ from .pbfixed import FieldDef, FixedLayout, file_descriptor_set, packed_doubles
 from .states import State
 from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, Telemetry
 
+_ID, _DLC, _DATA = (operator.attrgetter(a) for a in ("arbitration_id", "dlc", "data"))
 MCAP_NAME = "run.mcap"
 PROFILE = ""  # no ROS profile: protobuf channels with self-describing schemas
 LIBRARY = "ballbot_rt run.mcap/1"
@@ -133,8 +135,10 @@ def _can_raw_layout(dlc: int) -> FixedLayout:
 class McapRecorder:
     """``run.mcap`` from the telemetry rows and the CAN frames, on its own thread."""
 
-    BATCH_S = 0.05
+    BATCH_S = 0.5  # without a live view: fewer, larger batches cost the GIL less
+    LIVE_BATCH_S = 0.05  # with one: what the viewer's latency allows
     CHUNK_CYCLES = 500  # one chunk per 500 cycles (1 s at 500 Hz)
+    COMPRESSION = "lz4"
 
     def __init__(
         self,
@@ -170,7 +174,9 @@ class McapRecorder:
             self._staged = StagedFile(path)
             try:
                 self._fh = open(self._staged.tmp, "wb")  # noqa: SIM115 — closed by stop()
-                self._writer = McapBlockWriter(self._fh, library=LIBRARY, profile=PROFILE)
+                self._writer = McapBlockWriter(
+                    self._fh, library=LIBRARY, profile=PROFILE, compression=self.COMPRESSION
+                )
             except BaseException:
                 self._discard()
                 raise
@@ -252,7 +258,7 @@ class McapRecorder:
 
     def _run(self) -> None:
         try:
-            while not self._stop.wait(self.BATCH_S):
+            while not self._stop.wait(self.LIVE_BATCH_S if self._sinks else self.BATCH_S):
                 self._step(final=False)
         except BaseException as exc:  # reported by stop(); the loop never depends on it
             self._error = exc
@@ -300,9 +306,9 @@ class McapRecorder:
             return
         msgs = frames[:n]
         del frames[:n]  # the logger thread may append meanwhile: only the first n go
-        ids = np.fromiter((m.arbitration_id for m in msgs), np.int64, n)
-        dlc = np.fromiter((m.dlc for m in msgs), np.int64, n)
-        buf = np.frombuffer(b"".join([m.data for m in msgs]), dtype=np.uint8)
+        ids = np.fromiter(map(_ID, msgs), np.int64, n)  # the only per-frame Python work
+        dlc = np.fromiter(map(_DLC, msgs), np.int64, n)
+        buf = np.frombuffer(b"".join(map(_DATA, msgs)), dtype=np.uint8)
         dlc = np.minimum(dlc, 8)
         starts = np.concatenate(([0], np.cumsum(dlc)[:-1]))
         data = np.zeros((n, 8), np.uint8)

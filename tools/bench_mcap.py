@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""What writing run.mcap costs a lockstep run. Not a test.
+
+    .venv/bin/python tools/bench_mcap.py [--repeat N] [--writers]
+
+Runs the lockstep 1m_diag in-process ``--repeat`` times with and without run.mcap
+(alternating, so a change of the machine's load hits both alike) and prints the wall
+time of the whole session (loop + write-up: what a user waits for) — min and median
+of each, and the overhead. ``--writers`` also times the candidate MCAP writers per
+message (foxglove-sdk ``Channel.log``, the ``mcap`` package's ``Writer.add_message``,
+this project's block writer) on 150 000 messages of 120 bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def one_run(mcap: bool, log_dir: Path) -> float:
+    """Wall seconds of one lockstep 1m_diag session (run_session start to end)."""
+    from ballbot_rt.app.robot import load_robot_config
+    from ballbot_rt.app.session import SessionOptions, run_session
+    from ballbot_rt.planner.planfile import load_plan
+    from ballbot_rt.runtime.loop import RunSpec
+
+    cfg = load_robot_config(None)
+    plan = load_plan(REPO / "plans/1m_diag.npz", rate_hz=cfg.control.rate_hz, limits=cfg.limits)
+    opts = SessionOptions(
+        cfg=cfg,
+        spec=RunSpec(plan=plan, lockstep=True),
+        sim=True,
+        log_dir=log_dir,
+        install_signal_handlers=False,
+        mcap=mcap,
+    )
+    t0 = time.perf_counter()
+    res = run_session(opts)
+    wall = time.perf_counter() - t0
+    assert res.exit_code == 0
+    return wall
+
+
+def writers(n: int = 150_000) -> None:
+    """Per-message cost of the candidate writers."""
+    import io
+
+    import foxglove
+    import numpy as np
+    from foxglove import Channel, Context, Schema
+    from mcap.writer import Writer
+
+    from ballbot_rt.runtime.mcapfile import Block, McapBlockWriter
+
+    payload = bytes(120)
+    with tempfile.TemporaryDirectory() as d:
+        ctx = Context()
+        w = foxglove.open_mcap(Path(d) / "sdk.mcap", context=ctx)
+        schema = Schema(name="x", encoding="protobuf", data=b"")
+        chs = [
+            Channel(f"/t{i}", schema=schema, message_encoding="protobuf", context=ctx)
+            for i in range(10)
+        ]
+        t0 = time.perf_counter()
+        for i in range(n):
+            chs[i % 10].log(payload, log_time=i * 1000)
+        w.close()
+        print(f"foxglove-sdk Channel.log      {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message")
+    buf = io.BytesIO()
+    mw = Writer(buf)
+    mw.start()
+    sid = mw.register_schema("x", "protobuf", b"")
+    ids = [mw.register_channel(f"/t{i}", "protobuf", sid) for i in range(10)]
+    t0 = time.perf_counter()
+    for i in range(n):
+        mw.add_message(ids[i % 10], i * 1000, payload, i * 1000)
+    mw.finish()
+    print(f"mcap Writer.add_message       {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message")
+    buf = io.BytesIO()
+    bw = McapBlockWriter(buf, library="bench")
+    cids = [bw.add_channel(f"/t{i}", "protobuf", bw.add_schema("x", "protobuf", b""), {}) for i in range(10)]
+    t0 = time.perf_counter()
+    per_chunk = 5000  # 500 cycles × 10 channels, as the recorder writes them
+    for start in range(0, n, per_chunk):
+        blocks = []
+        for c in cids:
+            m = per_chunk // len(cids)
+            t = np.arange(start, start + m, dtype=np.int64) * 1000
+            blocks.append(
+                Block(c, np.zeros((m, 120), np.uint8), t, np.zeros(m, np.uint32), t // 1000)
+            )
+        bw.write_chunk(blocks)
+    bw.finish()
+    print(f"ballbot_rt McapBlockWriter    {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message")
+
+
+def main() -> int:
+    """Print the wall times with and without run.mcap and the overhead."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--writers", action="store_true", help="also time the candidate writers")
+    args = ap.parse_args()
+    if args.writers:
+        writers()
+    times: dict[bool, list[float]] = {False: [], True: []}
+    with tempfile.TemporaryDirectory() as d:
+        one_run(True, Path(d) / "warm-up")
+        for i in range(args.repeat):
+            for mcap in (False, True) if i % 2 == 0 else (True, False):
+                times[mcap].append(one_run(mcap, Path(d) / f"{i}-{mcap}"))
+    for mcap in (False, True):
+        v = times[mcap]
+        print(
+            f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: "
+            f"min {min(v):.3f} s, median {statistics.median(v):.3f} s  ({args.repeat} runs)"
+        )
+    over_min = min(times[True]) / min(times[False]) - 1
+    over_med = statistics.median(times[True]) / statistics.median(times[False]) - 1
+    print(f"overhead: {100 * over_min:+.1f} % (min), {100 * over_med:+.1f} % (median)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

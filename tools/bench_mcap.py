@@ -72,7 +72,9 @@ def writers(n: int = 150_000) -> None:
         for i in range(n):
             chs[i % 10].log(payload, log_time=i * 1000)
         w.close()
-        print(f"foxglove-sdk Channel.log      {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message")
+        print(
+            f"foxglove-sdk Channel.log      {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message"
+        )
     buf = io.BytesIO()
     mw = Writer(buf)
     mw.start()
@@ -85,7 +87,10 @@ def writers(n: int = 150_000) -> None:
     print(f"mcap Writer.add_message       {(time.perf_counter() - t0) / n * 1e6:6.2f} µs/message")
     buf = io.BytesIO()
     bw = McapBlockWriter(buf, library="bench")
-    cids = [bw.add_channel(f"/t{i}", "protobuf", bw.add_schema("x", "protobuf", b""), {}) for i in range(10)]
+    cids = [
+        bw.add_channel(f"/t{i}", "protobuf", bw.add_schema("x", "protobuf", b""), {})
+        for i in range(10)
+    ]
     t0 = time.perf_counter()
     per_chunk = 5000  # 500 cycles × 10 channels, as the recorder writes them
     for start in range(0, n, per_chunk):

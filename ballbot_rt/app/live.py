@@ -80,6 +80,7 @@ class LiveServer:
         self._last_bucket: dict[int, int] = {}
         self._inbox: queue.Queue[tuple[int, np.ndarray, np.ndarray]] = queue.Queue(INBOX_BATCHES)
         self._clients: set[_Client] = set()
+        self._tasks: set[asyncio.Future[Any]] = set()
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -261,7 +262,9 @@ class LiveServer:
     def _advertise_all(self) -> None:
         text = self._advertise_text()
         for c in list(self._clients):
-            asyncio.ensure_future(c.ws.send(text))
+            task = asyncio.ensure_future(c.ws.send(text))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
 
     async def _refuse(self, c: _Client, what: str) -> None:
         self.refused += 1

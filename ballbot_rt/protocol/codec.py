@@ -171,7 +171,6 @@ class MessageCodec:
                 out.append(raw * s.scale + s.offset)
         return tuple(out)
 
-
     def crc(self, data: bytes | bytearray) -> int:
         """The E2E CRC that byte 0 of ``data`` should hold."""
         return _crc.e2e_crc(self.data_id, data[1 : self.dlc])

@@ -267,7 +267,9 @@ class McapBlockWriter:
         summary = sb.end()
         crc = zlib.crc32(summary)
         crc = zlib.crc32(
-            struct.pack("<BQQQ", int(Opcode.FOOTER), 8 + 8 + 4, summary_start, summary_offset_start),
+            struct.pack(
+                "<BQQQ", int(Opcode.FOOTER), 8 + 8 + 4, summary_start, summary_offset_start
+            ),
             crc,
         )
         self._write(summary)

@@ -188,8 +188,12 @@ class McapRecorder:
         self._state_layout, state_schema = _flat_message("ballbot.RobotState", state_columns())
         self._timing_layout, timing_schema = _flat_message("ballbot.LoopTiming", timing_columns())
         self._tf_layout = _frame_transform_layout()
-        self.ch_state = self._channel("/robot/state", ("ballbot.RobotState", "protobuf", state_schema))
-        self.ch_timing = self._channel("/loop/timing", ("ballbot.LoopTiming", "protobuf", timing_schema))
+        self.ch_state = self._channel(
+            "/robot/state", ("ballbot.RobotState", "protobuf", state_schema)
+        )
+        self.ch_timing = self._channel(
+            "/loop/timing", ("ballbot.LoopTiming", "protobuf", timing_schema)
+        )
         self.ch_tf = self._channel("/tf", schema_of(FrameTransform))
         self.ch_log = self._channel("/log", schema_of(Log))
         self.ch_plan = self._channel("/plan", ("ballbot.Plan", "protobuf", _plan_schema()))
@@ -213,10 +217,12 @@ class McapRecorder:
                     layout.double(i, key)
                     fields.append(FieldDef(key, i, "double"))
             name = f"ballbot.can.{mc.name}"
-            ch = self._channel(f"/can/{mc.name}", (name, "protobuf", file_descriptor_set(name, fields)))
+            ch = self._channel(
+                f"/can/{mc.name}", (name, "protobuf", file_descriptor_set(name, fields))
+            )
             self._decoders[mc.frame_id] = (mc, ch, layout, keys)
-        self._sync_id = codec["SYNC"].frame_id
-        self._estop = codec["ESTOP"] if "ESTOP" in codec else None
+        self._sync_id = codec[codec.schedule.sync].frame_id
+        self._estop = codec[codec.schedule.estop]
         self._seq: dict[int, int] = {c.id: 0 for c in self.channels}
         self._syncs = 0  # SYNC frames seen
         self._done = 0  # cycles processed
@@ -444,7 +450,11 @@ class McapRecorder:
         for i in np.flatnonzero(cols["skipped_periods"] > 0):
             k = a + int(i)
             skipped = int(cols["skipped_periods"][i])
-            out.append(self._log(int(t_ns[i]), k, "Warning", f"overrun at cycle {k}: {skipped} period(s) skipped"))
+            out.append(
+                self._log(
+                    int(t_ns[i]), k, "Warning", f"overrun at cycle {k}: {skipped} period(s) skipped"
+                )
+            )
         return out
 
     def _can(self, ready: int | None) -> list[Block]:
@@ -471,7 +481,13 @@ class McapRecorder:
                 len(idx), {"id": ids[idx], "data": data[idx, : int(d)], "cycle": cycle[idx]}
             )
             out.append(
-                Block(self.ch_raw, enc, t_ns[idx], (seq_all[idx] & 0xFFFFFFFF).astype(np.uint32), cycle[idx])
+                Block(
+                    self.ch_raw,
+                    enc,
+                    t_ns[idx],
+                    (seq_all[idx] & 0xFFFFFFFF).astype(np.uint32),
+                    cycle[idx],
+                )
             )
         for fid in np.unique(ids):
             dec = self._decoders.get(int(fid))
@@ -484,8 +500,8 @@ class McapRecorder:
             values = mc.decode_array(data[idx, : mc.dlc])
             enc = layout.encode(len(idx), dict(zip(keys, values, strict=True)))
             out.append(self._block(ch, enc, t_ns[idx], cycle[idx]))
-            if self._estop is not None and mc is self._estop:
-                r = 3 + mc.signal_names.index("Reason") if "Reason" in mc.signal_names else None
+            if mc is self._estop:  # its (first) enumerated signal is the reason
+                r = next((3 + i for i, sg in enumerate(mc.signals) if sg.choices), None)
                 reasons = mc.signals[r - 3].choices or {} if r is not None else {}
                 for j, i in enumerate(idx):
                     code = int(values[r][j]) if r is not None else -1
@@ -503,10 +519,7 @@ class McapRecorder:
         plan = self._plan
         if plan is None:
             return []
-        body = b"".join(
-            packed_doubles(i, arr)
-            for i, arr in enumerate(_plan_arrays(plan), start=1)
-        )
+        body = b"".join(packed_doubles(i, arr) for i, arr in enumerate(_plan_arrays(plan), start=1))
         data = np.frombuffer(body, dtype=np.uint8).reshape(1, -1)
         return [self._block(self.ch_plan, data, np.zeros(1), np.zeros(1))]
 

@@ -85,6 +85,7 @@ class LiveServer:
         self._error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
+        self._wake: asyncio.Event | None = None  # set when the inbox has batches
         self._thread = threading.Thread(target=self._main, name="ballbot-live", daemon=True)
         self._thread.start()
         self._ready.wait(10.0)
@@ -130,6 +131,9 @@ class LiveServer:
                 self._inbox.put_nowait((b.channel_id, data, t_ns))
             except queue.Full:
                 self.dropped += len(t_ns)
+        if self._loop is not None and self._wake is not None:
+            with contextlib.suppress(RuntimeError):  # the server is already closed
+                self._loop.call_soon_threadsafe(self._wake.set)
 
     def stop(self) -> None:
         """Close every connection and the server; join the thread."""
@@ -163,6 +167,7 @@ class LiveServer:
 
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        self._wake = asyncio.Event()
         async with serve(
             self._handler,
             self.host,
@@ -184,11 +189,13 @@ class LiveServer:
     async def _pump(self) -> None:
         """Recorder batches → the subscribed clients' queues (oldest dropped when full)."""
         pack = struct.Struct("<BIQ").pack
+        assert self._wake is not None
         while True:
             try:
                 cid, data, t_ns = self._inbox.get_nowait()
             except queue.Empty:
-                await asyncio.sleep(0.01)
+                self._wake.clear()
+                await self._wake.wait()
                 continue
             for c in list(self._clients):
                 sub = c.by_channel.get(cid)

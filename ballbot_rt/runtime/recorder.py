@@ -136,7 +136,7 @@ class McapRecorder:
     """``run.mcap`` from the telemetry rows and the CAN frames, on its own thread."""
 
     BATCH_S = 0.5  # without a live view: fewer, larger batches cost the GIL less
-    LIVE_BATCH_S = 0.05  # with one: what the viewer's latency allows
+    LIVE_BATCH_S = 0.1  # with one: 10 updates a second for the viewer
     CHUNK_CYCLES = 500  # one chunk per 500 cycles (1 s at 500 Hz)
     COMPRESSION = "lz4"
 

@@ -105,10 +105,8 @@ def test_state_and_timing_values_equal_telemetry(run: dict[str, Any]) -> None:
         rows = [decode_flat(m.data, schema) for m in run["msgs"][topic]]
         for name in schema:
             base, _, ax = name.rpartition("_")
-            if name in tel:
-                expected = tel[name]
-            else:  # a per-plane column: name_x / name_y
-                expected = tel[base][:, "xy".index(ax)]
+            # a per-plane column is name_x / name_y
+            expected = tel[name] if name in tel else tel[base][:, "xy".index(ax)]
             got = np.array([r[name] for r in rows])
             assert np.array_equal(got.astype(expected.dtype), expected), name
             assert np.array_equal(got, expected.astype(got.dtype)), name
@@ -129,7 +127,11 @@ def test_frame_transform_is_the_pose_on_the_floor(run: dict[str, Any], hw: HwCon
         assert f[2][0] == b"world"
         assert f[3][0] == b"base_link"
         tr = decode_flat(f[4][0], {"x": (1, 1, False), "y": (2, 1, False), "z": (3, 1, False)})
-        assert (tr["x"], tr["y"], tr["z"]) == (tel["pos"][k, 0], tel["pos"][k, 1], hw.model.r_ball_m)
+        assert (tr["x"], tr["y"], tr["z"]) == (
+            tel["pos"][k, 0],
+            tel["pos"][k, 1],
+            hw.model.r_ball_m,
+        )
         q = decode_flat(
             f[5][0], {n: (i, 1, False) for i, n in enumerate(("x", "y", "z", "w"), start=1)}
         )

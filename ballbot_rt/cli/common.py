@@ -306,7 +306,7 @@ MAX_PORT = 65535
 
 
 def parse_live(text: str) -> tuple[str | None, int]:
-    """argparse type of ``--live [ADDR:]PORT``: (address or None, port 1..65535; 0 = any free)."""
+    """argparse type of ``--live [ADDR:]PORT``: (address or None, port 0..65535; 0: any free)."""
     host, sep, port_text = text.strip().rpartition(":")
     if len(text) > 300:
         raise argparse.ArgumentTypeError(f"expected [ADDR:]PORT, got {text[:80]!r}…")

@@ -76,7 +76,10 @@ def test_a_client_receives_the_state_and_a_stalled_client_is_dropped_and_counted
     port = _free_port()
     opts = SessionOptions(
         cfg=hw,
-        spec=RunSpec(plan=None, balance_duration_s=5.0),
+        # lockstep: messages flow 10-20× faster than real time and no deadline can be
+        # missed on a loaded test machine (the timing with a stalled client in real time
+        # is tools/bench_live.py's, not a test's)
+        spec=RunSpec(plan=None, balance_duration_s=20.0, lockstep=True),
         mode="balance",
         sim=True,
         log_dir=tmp_path,
@@ -127,7 +130,7 @@ def test_a_client_receives_the_state_and_a_stalled_client_is_dropped_and_counted
 
 @pytest.mark.slow
 def test_client_messages_are_refused_and_change_nothing(hw: HwConfig, tmp_path: Path) -> None:
-    spec = RunSpec(plan=None, balance_duration_s=30.0, lockstep=True)
+    spec = RunSpec(plan=None, balance_duration_s=15.0, lockstep=True)
     base = dict(cfg=hw, spec=spec, mode="balance", sim=True, install_signal_handlers=False)
     port = _free_port()
     th, out = _start(SessionOptions(**base, log_dir=tmp_path / "live", live=("127.0.0.1", port)))

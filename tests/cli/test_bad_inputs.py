@@ -96,6 +96,18 @@ RT_CASES: dict[str, tuple[list[str], str]] = {
     "sim duration huge": (["sim", "--lockstep", "--duration", "1e300"], "≤ 604800 s"),
     "sim seed 2**32": (["sim", "--seed", str(2**32)], "< 2**32"),
     "sim push huge": (["sim", "--fault", "push@1:torque=-1e5"], "push torque"),
+    "live port huge": ([*BAL, "--live", "70000"], "--live: expected a port 0..65535"),
+    "live port negative": ([*RUN, "--live", "-1"], "--live"),
+    "live port text": ([*BAL, "--live", "abc"], "--live: expected [ADDR:]PORT"),
+    "live address without port": ([*BAL, "--live", "localhost:"], "--live: expected [ADDR:]PORT"),
+    "live port without address": ([*BAL, "--live", ":8765"], "--live: expected ADDR:PORT"),
+    "live 10k chars": ([*BAL, "--live", "1" * 10000], "--live: expected [ADDR:]PORT"),
+    "live-host without live": ([*BAL, "--live-host", "0.0.0.0"], "--live-host needs --live"),
+    "live-host with a space": ([*BAL, "--live", "--live-host", "a b"], "--live-host: expected"),
+    "live and live-host disagree": (
+        [*BAL, "--live", "127.0.0.1:9", "--live-host", "0.0.0.0"],
+        "disagree",
+    ),
 }
 
 
@@ -349,3 +361,16 @@ def test_damaged_telemetry_still_shows_the_summary(good_run, capsys, tmp_path: P
     (d / "telemetry.npz").unlink()  # e.g. a run that exited 4 (disk full)
     out = assert_refused(capsys, rt_cli.main, ["report", str(d)], "no telemetry.npz", tmp_path)
     assert "completed" in out  # the partial report: what summary.json says
+
+
+def test_a_live_port_in_use_is_refused_before_anything_starts(capsys, tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        argv = [*BAL, "--duration", "0.5", "--live", str(port), "--log-dir", str(tmp_path / "r")]
+        assert_refused(
+            capsys, rt_cli.main, argv, f"--live: cannot listen on 127.0.0.1:{port}", tmp_path
+        )

@@ -14,6 +14,7 @@ this project's block writer) on 150 000 messages of 120 bytes.
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import sys
 import tempfile
@@ -24,8 +25,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
-def one_run(mcap: bool, log_dir: Path) -> float:
-    """Wall seconds of one lockstep 1m_diag session (run_session start to end)."""
+def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
+    """(wall, process CPU) seconds of one lockstep 1m_diag session (run_session start to end)."""
     from ballbot_rt.app.robot import load_robot_config
     from ballbot_rt.app.session import SessionOptions, run_session
     from ballbot_rt.planner.planfile import load_plan
@@ -41,11 +42,13 @@ def one_run(mcap: bool, log_dir: Path) -> float:
         install_signal_handlers=False,
         mcap=mcap,
     )
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     res = run_session(opts)
     wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
     assert res.exit_code == 0
-    return wall
+    return wall, (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
 
 
 def writers(n: int = 150_000) -> None:
@@ -114,21 +117,27 @@ def main() -> int:
     args = ap.parse_args()
     if args.writers:
         writers()
-    times: dict[bool, list[float]] = {False: [], True: []}
+    times: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
     with tempfile.TemporaryDirectory() as d:
         one_run(True, Path(d) / "warm-up")
         for i in range(args.repeat):
             for mcap in (False, True) if i % 2 == 0 else (True, False):
                 times[mcap].append(one_run(mcap, Path(d) / f"{i}-{mcap}"))
     for mcap in (False, True):
-        v = times[mcap]
+        wall = [w for w, _ in times[mcap]]
+        cpu = [c for _, c in times[mcap]]
         print(
-            f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: "
-            f"min {min(v):.3f} s, median {statistics.median(v):.3f} s  ({args.repeat} runs)"
+            f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: wall min "
+            f"{min(wall):.3f} s, median {statistics.median(wall):.3f} s; process CPU min "
+            f"{min(cpu):.3f} s  ({args.repeat} runs)"
         )
-    over_min = min(times[True]) / min(times[False]) - 1
-    over_med = statistics.median(times[True]) / statistics.median(times[False]) - 1
-    print(f"overhead: {100 * over_min:+.1f} % (min), {100 * over_med:+.1f} % (median)")
+    for k, what in ((0, "wall"), (1, "process CPU")):
+        on = [x[k] for x in times[True]]
+        off = [x[k] for x in times[False]]
+        print(
+            f"overhead ({what}): {100 * (min(on) / min(off) - 1):+.1f} % (min), "
+            f"{100 * (statistics.median(on) / statistics.median(off) - 1):+.1f} % (median)"
+        )
     return 0
 
 

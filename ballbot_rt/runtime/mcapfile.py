@@ -19,6 +19,7 @@ indexes (or sort) and do not assume an order inside a chunk.
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 from dataclasses import dataclass
@@ -29,7 +30,6 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -94,7 +94,7 @@ class McapBlockWriter:
         if compression == "lz4":
             import lz4.frame
 
-            self._compress = lz4.frame.compress
+            self._compress = functools.partial(lz4.frame.compress, content_checksum=True)
         elif compression == "zstd":
             import zstandard
 
@@ -180,19 +180,22 @@ class McapBlockWriter:
         self._start_ns = t_min if self._start_ns is None else min(self._start_ns, t_min)
         self._end_ns = max(self._end_ns, t_max)
         compressed = self._compress(records) if self._compress is not None else bytes(records)
-        chunk = Chunk(
-            message_start_time=t_min,
-            message_end_time=t_max,
-            uncompressed_size=len(records),
-            uncompressed_crc=zlib.crc32(records),
-            compression=self._compression,
-            data=compressed,
+        # the Chunk record (as mcap.records.Chunk writes it), its data not copied again
+        comp = self._compression.encode()
+        head = struct.pack(
+            f"<QQQI I{len(comp)}sQ",
+            t_min,
+            t_max,
+            len(records),
+            0,  # uncompressed_crc 0 = "not computed" (MCAP spec); lz4 frames carry a checksum
+            len(comp),
+            comp,
+            len(compressed),
         )
-        rb = RecordBuilder()
-        chunk.write(rb)
-        chunk_bytes = rb.end()
         chunk_start = self._pos
-        self._write(chunk_bytes)
+        self._write(struct.pack("<BQ", int(Opcode.CHUNK), len(head) + len(compressed)) + head)
+        self._write(compressed)
+        chunk_length = self._pos - chunk_start
         index_start = self._pos
         index_offsets_map: dict[int, int] = {}
         idx_parts: list[bytes] = []
@@ -221,10 +224,10 @@ class McapBlockWriter:
                 message_start_time=t_min,
                 message_end_time=t_max,
                 chunk_start_offset=chunk_start,
-                chunk_length=len(chunk_bytes),
+                chunk_length=chunk_length,
                 message_index_offsets=index_offsets_map,
                 message_index_length=len(index_bytes),
-                compression=chunk.compression,
+                compression=self._compression,
                 compressed_size=len(compressed),
                 uncompressed_size=len(records),
             )

@@ -475,7 +475,7 @@ class McapRecorder:
         base = self._seq[self.ch_raw]
         self._seq[self.ch_raw] = base + take
         seq_all = np.arange(base, base + take, dtype=np.int64)
-        for d in np.unique(dlc):
+        for d in np.flatnonzero(np.bincount(dlc, minlength=9)):  # (np.unique imports numpy.ma)
             idx = np.flatnonzero(dlc == d)
             enc = self._raw_layouts[int(d)].encode(
                 len(idx), {"id": ids[idx], "data": data[idx, : int(d)], "cycle": cycle[idx]}
@@ -489,7 +489,7 @@ class McapRecorder:
                     cycle[idx],
                 )
             )
-        for fid in np.unique(ids):
+        for fid in _distinct(ids):
             dec = self._decoders.get(int(fid))
             if dec is None:
                 continue
@@ -548,6 +548,14 @@ class McapRecorder:
         )
         data = np.frombuffer(msg.encode(), dtype=np.uint8).reshape(1, -1)
         return [self._block(self.ch_path, data, np.array([t_ns]), np.array([cycle]))]
+
+
+def _distinct(ids: np.ndarray) -> np.ndarray:
+    """The distinct values of ``ids`` (CAN ids ≥ 0), ascending."""
+    if len(ids) and int(ids.max()) < 1 << 12:
+        return np.flatnonzero(np.bincount(ids))
+    s = np.sort(ids)
+    return s[np.concatenate(([True], s[1:] != s[:-1]))] if len(s) else s
 
 
 PLAN_FIELDS = (

@@ -237,3 +237,23 @@ def test_a_failed_mcap_write_leaves_nothing_and_is_reported(
     ]
     assert res.summary["records_incomplete"] == ["run.mcap not written (No space left on device)"]
     assert res.summary["mcap"] == "run.mcap not written (No space left on device)"
+
+
+def test_a_fault_run_logs_the_fault_and_the_estop(
+    hw: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    res = session(hw, tmp_path, plan=plan_1m, faults=("push@3:torque=3000,duration=0.05",))
+    assert res.exit_code == 3
+    chans, msgs = _read(res.run_dir / MCAP_NAME)
+    texts = [fields(m.data)[3][0].decode() for m in msgs["/log"]]
+    levels = [fields(m.data)[2][0] for m in msgs["/log"]]
+    fault = res.summary["fault"]
+    line = f"FAULT at cycle {fault['cycle']}: {fault['reason']}"
+    assert line in texts
+    assert levels[texts.index(line)] == 4  # foxglove.LogLevel ERROR
+    estops = [t for t in texts if t.startswith("ESTOP from node 1: ")]
+    assert len(estops) == 2  # the detecting cycle's and its repetition
+    assert fault["reason"].split(":")[0].upper() in estops[0].replace(" ", "_")
+    n = res.summary["cycles"]
+    assert len(msgs["/robot/state"]) == n
+    assert len(msgs["/can/ESTOP"]) == 2

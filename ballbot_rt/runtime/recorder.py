@@ -177,6 +177,9 @@ class McapRecorder:
                 self._writer = McapBlockWriter(
                     self._fh, library=LIBRARY, profile=PROFILE, compression=self.COMPRESSION
                 )
+            except OSError as exc:  # a full disk: the run goes on, stop() reports it
+                self.write_error = exc
+                self._discard()
             except BaseException:
                 self._discard()
                 raise
@@ -245,9 +248,12 @@ class McapRecorder:
         name, encoding, data = schema
         cid = len(self.channels) + 1
         if self._writer is not None:
-            sid = self._writer.add_schema(name, encoding, data)
-            got = self._writer.add_channel(topic, "protobuf", sid, {})
-            assert got == cid
+            try:
+                sid = self._writer.add_schema(name, encoding, data)
+                self._writer.add_channel(topic, "protobuf", sid, {})
+            except OSError as exc:  # a full disk: as in _write_chunk
+                self.write_error = exc
+                self._discard()
         self.channels.append(ChannelInfo(cid, topic, name, encoding, data))
         return cid
 

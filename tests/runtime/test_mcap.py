@@ -244,7 +244,7 @@ def test_a_fault_run_logs_the_fault_and_the_estop(
 ) -> None:
     res = session(hw, tmp_path, plan=plan_1m, faults=("push@3:torque=3000,duration=0.05",))
     assert res.exit_code == 3
-    chans, msgs = _read(res.run_dir / MCAP_NAME)
+    _chans, msgs = _read(res.run_dir / MCAP_NAME)
     texts = [fields(m.data)[3][0].decode() for m in msgs["/log"]]
     levels = [fields(m.data)[2][0] for m in msgs["/log"]]
     fault = res.summary["fault"]

@@ -43,7 +43,7 @@ from .pbfixed import FieldDef, FixedLayout, file_descriptor_set, packed_doubles
 from .states import State
 from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, Telemetry
 
-_ID, _DLC, _DATA = (operator.attrgetter(a) for a in ("arbitration_id", "dlc", "data"))
+_ID, _DATA = operator.attrgetter("arbitration_id"), operator.attrgetter("data")
 MCAP_NAME = "run.mcap"
 PROFILE = ""  # no ROS profile: protobuf channels with self-describing schemas
 LIBRARY = "ballbot_rt run.mcap/1"
@@ -319,15 +319,15 @@ class McapRecorder:
         msgs = frames[:n]
         del frames[:n]  # the logger thread may append meanwhile: only the first n go
         ids = np.fromiter(map(_ID, msgs), np.int64, n)  # the only per-frame Python work
-        dlc = np.fromiter(map(_DLC, msgs), np.int64, n)
-        buf = np.frombuffer(b"".join(map(_DATA, msgs)), dtype=np.uint8)
+        datas = list(map(_DATA, msgs))
+        dlc = np.fromiter(map(len, datas), np.int64, n)
+        buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
         dlc = np.minimum(dlc, 8)
         starts = np.concatenate(([0], np.cumsum(dlc)[:-1]))
-        data = np.zeros((n, 8), np.uint8)
         col = np.arange(8)
-        mask = col < dlc[:, None]
-        pos = starts[:, None] + col
-        data[mask] = buf[pos[mask]] if buf.size else 0
+        padded = np.concatenate((buf, np.zeros(8, np.uint8)))  # a gather past the end reads 0
+        data = padded[starts[:, None] + col]  # each frame's 8 bytes from its start …
+        data *= col < dlc[:, None]  # … its own DLC of them, the rest 0
         is_sync = ids == self._sync_id
         cycle = np.maximum(self._syncs + np.cumsum(is_sync) - 1, 0)
         self._syncs += int(is_sync.sum())

@@ -29,6 +29,7 @@ import contextlib
 import json
 import logging
 import queue
+import socket
 import struct
 import threading
 import time
@@ -48,6 +49,7 @@ INBOX_BATCHES = 64  # recorder → server batches waiting
 CLIENT_QUEUE_MESSAGES = 512  # per client
 MAX_CLIENT_MESSAGE_BYTES = 64 * 1024  # a subscribe list of every channel is ~2 kB
 MAX_CLIENTS = 16
+SEND_BUFFER_BYTES = 64 * 1024  # per client socket (instead of autotuning up to megabytes)
 MAX_SUBSCRIPTIONS = 1024
 EVENT_TOPICS = frozenset({"/log", "/plan", "/plan/path"})  # never rate-limited
 _STATUS_ERROR = 2
@@ -213,6 +215,10 @@ class LiveServer:
         if len(self._clients) >= MAX_CLIENTS:
             await ws.close(1013, "too many clients")
             return
+        sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
+        if sock is not None:  # bounded kernel buffering: a stalled client shows in seconds
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         c = _Client(ws)
         self._clients.add(c)
         self.clients_total += 1

@@ -64,7 +64,7 @@ def test_plant_option_chooses_mujoco_and_the_banner_says_so(capsys):
     args = ["--interface", "virtual", "--channel", "cli-3", "--lockstep", "--duration", "0.2"]
     assert main(["sim", *args, "--plant", "mujoco"]) == 0
     out = capsys.readouterr().out
-    assert "plant: mujoco 3-D (ball on a free joint, body on a ball joint; RK4 2 ms" in out
+    assert "plant: mujoco 3-D (ball on a free joint, body on a ball joint; RK4 0.5 ms" in out
     assert "constraint (MuJoCo frictionloss) Coulomb D_c 4.39 N·m" in out
 
 

@@ -167,7 +167,8 @@ def argv_strategy(
     structured = st.tuples(
         st.sampled_from(commands), st.lists(st.one_of(pair, token.map(lambda t: [t])), max_size=8)
     ).map(lambda c: [c[0], *(t for p in c[1] for t in p)])
-    good = st.sampled_from(GOOD_PAIRS)  # valid values at and inside their bounds
+    # valid values at and inside their bounds, of the options this CLI has
+    good = st.sampled_from([p for p in GOOD_PAIRS if p[0] in options])
     near_valid = st.tuples(
         st.sampled_from(bases), st.lists(st.one_of(good, good, pair), max_size=3)
     ).map(lambda c: [*c[0], *(t for p in c[1] for t in p)])

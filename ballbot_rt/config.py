@@ -216,12 +216,25 @@ class ODriveConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class Cia402Config:
+    """``drives.cia402``: what the controller writes into each CiA 402 drive (§9.2)."""
+
+    controller_node_id: int = _f(default=0x20, ge=1, le=127)  # its CiA 301 heartbeat 0x700+n
+    rated_torque_mnm: int = _f(default=300, ge=1, le=0xFFFF_FFFF)  # 0x6076 motor rated torque
+    max_torque_permille: int = _f(default=10000, ge=1, le=0x7FFF)  # 0x6072 (‰ of rated)
+    heartbeat_producer_ms: int = _f(default=100, ge=1, le=0xFFFF)  # 0x1017
+    heartbeat_consumer_ms: int = _f(default=250, ge=1, le=0xFFFF)  # 0x1016:01 (controller)
+    arm_grace_s: float = _f(default=0.1, gt=0.0, le=1.0)  # Operation enabled shown within
+
+
+@dataclass(frozen=True, kw_only=True)
 class DrivesConfig:
     """``drives:``: which profile the drives speak and each axis's parameters (§9)."""
 
     profile: str = _f(default="native", choices=("native", "odrive", "cia402"))
     axes: dict[str, DriveAxisConfig] = _f(default={})
     odrive: ODriveConfig = _f(default=ODriveConfig())
+    cia402: Cia402Config = _f(default=Cia402Config())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -583,6 +596,9 @@ def _check_drives(cfg: HwConfig) -> None:
     nodes = [ax.node_id for ax in d.axes.values()]
     if len(set(nodes)) != len(nodes):
         raise ConfigError(src, "drives.axes", "node ids must be unique")
+    if d.profile == "cia402":
+        _check_cia402(cfg)
+        return
     if d.profile != "odrive":
         return
     o = d.odrive
@@ -609,6 +625,38 @@ def _check_drives(cfg: HwConfig) -> None:
         if not 0 <= v <= 0xFFFF:
             raise ConfigError(
                 src, f"drives.odrive.watchdog_endpoints.{k}", f"expected 0..65535, got {v}"
+            )
+    # node-id range and CAN-id collisions: app.robot.check_drive_ids (protocol facts)
+
+
+def _check_cia402(cfg: HwConfig) -> None:
+    """CiA 402 settings that depend on other sections (docs/DESIGN.md §9.2)."""
+    src = cfg.source
+    c = cfg.drives.cia402
+    for name, ax in cfg.drives.axes.items():
+        if ax.encoder_counts_per_rev <= 0:
+            raise ConfigError(
+                src, f"drives.axes.{name}.encoder_counts_per_rev", "CiA 402 needs counts > 0"
+            )
+    if c.heartbeat_producer_ms / 1000.0 >= cfg.safety.heartbeat_timeout_s:
+        raise ConfigError(
+            src, "drives.cia402.heartbeat_producer_ms", "must be below safety.heartbeat_timeout_s"
+        )
+    if c.heartbeat_consumer_ms / 1000.0 <= cfg.can.heartbeat_period_s:
+        raise ConfigError(
+            src,
+            "drives.cia402.heartbeat_consumer_ms",
+            "must exceed can.heartbeat_period_s (the controller's heartbeat period)",
+        )
+    limit_nm = cfg.limits.max_current_a * cfg.limits.torque_per_amp_nm
+    for name, ax in cfg.drives.axes.items():
+        max_nm = c.max_torque_permille * c.rated_torque_mnm * 1e-6 * ax.gear_ratio
+        if max_nm < limit_nm * 0.999:
+            raise ConfigError(
+                src,
+                "drives.cia402.max_torque_permille",
+                f"the drive's limit {max_nm:g} N·m at the ball (axis {name}) is below "
+                f"limits.max_current_a · torque_per_amp_nm = {limit_nm:g} N·m",
             )
     # node-id range and CAN-id collisions: app.robot.check_drive_ids (protocol facts)
 

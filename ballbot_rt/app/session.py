@@ -255,6 +255,10 @@ def bus_load(codec: Codec, cfg: HwConfig) -> dict[str, Any]:
         from ..protocol.profiles import odrive
 
         return odrive.bus_load(codec, cfg)
+    if cfg.drives.profile == "cia402":
+        from ..protocol.profiles import cia402
+
+        return cia402.bus_load(codec, cfg)
     return codec.schedule.bus_load(
         codec, cfg.control.rate_hz, cfg.can.bitrate, len(cfg.can.nodes), cfg.can.heartbeat_period_s
     )
@@ -408,7 +412,13 @@ def run_session(opts: SessionOptions) -> SessionResult:
         # whose own watchdog is off is refused here (nothing armed, nothing written).
         bring_poll = robot.poll if robot is not None else None
         bring_up = link.bring_up(poll=bring_poll)
-        if drive_profile is not None:
+        if cfg.drives.profile == "cia402":
+            from ..protocol.profiles.cia402 import supervision_problems
+
+            refused = supervision_problems(bring_up)
+            if refused:
+                raise FaultError("refusing to arm: " + "; ".join(refused))
+        elif drive_profile is not None:
             problems = watchdog_problems(bring_up, cfg)
             refused = [p for p in problems if not p.endswith(UNREAD)]
             if refused:

@@ -237,6 +237,7 @@ class ControllerLink:
         self.frames.describe_drive = prof.describe_error
         self._profile_handle = prof.handle
         self._profile_begin = prof.begin
+        self._profile_sync = prof.sync_frame
 
     def rx_ids(self) -> list[int]:
         """Every CAN id this controller must receive (kernel filters on socketcan)."""
@@ -290,7 +291,11 @@ class ControllerLink:
             # Frames still queued from earlier cycles are handled first, as late
             # (CANSimple frames carry no counter: freshness is the reception time).
             self.drain()
-            self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
+            own = self._profile_sync(self.sync_counter)
+            if own is None:
+                self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
+            else:  # the profile's SYNC replaces the project's (CiA 301, docs/DESIGN.md §9.2)
+                self._put_msg(own)
             prof.on_sync(self._put_msg, self._t)
             return
         self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
@@ -312,6 +317,10 @@ class ControllerLink:
         """Send the controller's heartbeat with ``node_state`` (a NodeState value)."""
         self._hb_counter = (self._hb_counter + 1) & COUNTER_MASK
         self._put(self._msg_hb, self._hb.encode(self._hb_counter, self.node_id, node_state))
+        if self.profile is not None:
+            hb = self.profile.heartbeat_frame()
+            if hb is not None:  # the drives' heartbeat consumers watch this one (§9.2)
+                self._put_msg(hb)
 
     def send_estop(self, reason: int) -> None:
         """Send an E-stop frame with the ``reason`` code."""

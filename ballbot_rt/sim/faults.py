@@ -42,6 +42,11 @@ disarm         ODrive ``node`` (drive_x) drops to IDLE without an error, latched
 heartbeat_loss ODrive ``node`` (drive_x) sends no heartbeat (its answers continue)
 deaf           ODrive ``node`` (drive_x) receives nothing: no answers, its watchdog expires
 watchdog_off   ODrive ``node`` (drive_x) has its watchdog disabled (read back by endpoint)
+emcy           CiA 402 ``node`` (drive_x) faults with EMCY ``code`` (0x2310: continuous
+               over-current), latched — ``drives.profile: cia402``; ``heartbeat_loss`` too
+drop_out       CiA 402 ``node`` (drive_x) leaves Operation enabled (no fault, no EMCY), latched
+sdo_abort      CiA 402 ``node`` (drive_x) aborts the start-up SDO write of object ``index``
+               (0x6060) with ``code`` (0x06090030: value range exceeded)
 =============  =========================================================================
 """
 
@@ -91,6 +96,9 @@ COMMAND_MESSAGES = _schedule.COMMAND_MESSAGES
 #: Fault kinds of the ODrive boards (sim/odrive.py); the latched ones act from T on.
 ODRIVE_KINDS: tuple[str, ...] = ("axis_error", "disarm", "heartbeat_loss", "deaf", "watchdog_off")
 ODRIVE_LATCHED: tuple[str, ...] = ("axis_error", "disarm", "watchdog_off")
+#: Fault kinds of the simulated CiA 402 drives (sim/cia402.py); latched from T on.
+CIA402_KINDS: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort", "heartbeat_loss")
+CIA402_LATCHED: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort")
 
 
 class _ArgError(Exception):
@@ -294,6 +302,25 @@ FAULT_KINDS: dict[str, _Kind] = {
     "watchdog_off": _Kind(
         "ODrive watchdog disabled in its configuration (latched)",
         {"node": (_choice(*DRIVE_NODES), "drive_x")},
+        latched=True,
+    ),
+    "emcy": _Kind(
+        "CiA 402 drive fault with an EMCY error code (latched)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x"), "code": (_int_range(0x1000, 0xFFFF), 0x2310)},
+        latched=True,
+    ),
+    "drop_out": _Kind(
+        "CiA 402 drive leaves Operation enabled, no fault (latched)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x")},
+        latched=True,
+    ),
+    "sdo_abort": _Kind(
+        "CiA 402 drive aborts a start-up SDO write (latched)",
+        {
+            "node": (_choice(*DRIVE_NODES), "drive_x"),
+            "index": (_int_range(0x1000, 0x6FFF), 0x6060),
+            "code": (_int_range(1, 0xFFFF_FFFF), 0x0609_0030),
+        },
         latched=True,
     ),
     "push": _Kind(

@@ -255,7 +255,16 @@ class SimulatedRobot:
         self._frozen: dict[str, tuple[float, ...]] = {}
         # The drive profile (docs/DESIGN.md §9): native drives above, or ODrive boards
         self.odrive = None
-        if cfg.drives.profile == "odrive":
+        self.cia402 = None
+        if cfg.drives.profile == "cia402":
+            from .cia402 import KINDS as CIA_KINDS
+            from .cia402 import Cia402Sim
+
+            for f in self.faults:
+                if f.nodes & set(_faults.DRIVE_NODES) and f.kind not in CIA_KINDS:
+                    raise f.error(f"fault kind {f.kind} is not modelled for CiA 402 drives")
+            self.cia402 = Cia402Sim(self, cfg)
+        elif cfg.drives.profile == "odrive":
             from .odrive import KINDS, ODriveSim
 
             for f in self.faults:
@@ -265,6 +274,14 @@ class SimulatedRobot:
         elif any(f.kind in _faults.ODRIVE_KINDS for f in self.faults):
             bad = next(f for f in self.faults if f.kind in _faults.ODRIVE_KINDS)
             raise bad.error(f"fault kind {bad.kind} needs drives.profile: odrive")
+        if self.cia402 is None and any(
+            f.kind in _faults.CIA402_KINDS and f.kind not in _faults.ODRIVE_KINDS
+            for f in self.faults
+        ):
+            bad = next(f for f in self.faults if f.kind in _faults.CIA402_KINDS)
+            raise bad.error(f"fault kind {bad.kind} needs drives.profile: cia402")
+        # The simulated drive train is the profile's (not the native drive nodes) when set
+        self._profile_drives = self.odrive is not None or self.cia402 is not None
 
     # --- public API ---------------------------------------------------------------------
 
@@ -321,6 +338,14 @@ class SimulatedRobot:
         if od is not None and fid in od.ids and not msg.is_extended_id:
             od.handle(msg)
             return
+        cia = self.cia402
+        if cia is not None and not msg.is_extended_id and not msg.is_remote_frame:
+            if fid in cia.ids:
+                cia.handle(msg)
+                return
+            if fid == self._sync_id:
+                self._on_cia_sync(msg.data)
+                return
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.stats["foreign"] += 1
         elif fid == self._sync_id:
@@ -332,15 +357,25 @@ class SimulatedRobot:
         else:
             self.stats["foreign"] += 1  # our own answers (receive_own_messages), others
 
-    def _on_sync(self, data: bytes | bytearray) -> None:
-        try:
-            crc_ok, counter, sender = self._m_sync.decode(data)
-        except ProtocolError:
-            self.stats["undecodable"] += 1
-            return
-        if not crc_ok or sender != self.controller_id:
+    def _on_cia_sync(self, data: bytes | bytearray) -> None:
+        """CiA 301 SYNC (DLC 1, counter 1..16): the IMU echoes counter − 1 (§9.2)."""
+        if len(data) != 1 or not 1 <= data[0] <= 16:
             self.stats["sync_rejected"] += 1
             return
+        self._on_sync(data, counter=data[0] - 1)
+        assert self.cia402 is not None
+        self.cia402.on_sync(data)
+
+    def _on_sync(self, data: bytes | bytearray, counter: int | None = None) -> None:
+        if counter is None:
+            try:
+                crc_ok, counter, sender = self._m_sync.decode(data)
+            except ProtocolError:
+                self.stats["undecodable"] += 1
+                return
+            if not crc_ok or sender != self.controller_id:
+                self.stats["sync_rejected"] += 1
+                return
         self.stats["sync"] += 1
         if self.lockstep:
             if self.sync_count > 0:
@@ -363,7 +398,7 @@ class SimulatedRobot:
             self._update_faults(t)
         if self.odrive is not None:
             self.odrive.tick(now)
-        else:
+        elif self.cia402 is None:
             self._check_drives(now)
         if self._delayed and self.lockstep:
             self._release_delayed(float(self.sync_count))
@@ -423,7 +458,7 @@ class SimulatedRobot:
                 pending[axis] = None
 
     def _on_estop(self, data: bytes | bytearray) -> None:
-        if self.odrive is not None:  # not CANSimple: an ODrive does not read it
+        if self._profile_drives:  # not CANSimple / CANopen: the drives do not read it
             self.stats["estop"] += 1
             return
         try:
@@ -478,7 +513,7 @@ class SimulatedRobot:
                 self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID),
             )
             self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
-        if self.odrive is not None:  # the boards answer the controller's remote requests
+        if self._profile_drives:  # the profile's drives answer (remote requests / TPDOs)
             return
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod
@@ -512,7 +547,7 @@ class SimulatedRobot:
         mc = self._m_hb["imu"]
         self._emit_hb("imu", mc, self.imu_hb_counter, self.imu_id, imu_state)
         self.imu_hb_counter += 1
-        if self.odrive is not None:  # the boards send their own heartbeats (tick)
+        if self._profile_drives:  # the boards send their own heartbeats (tick)
             return
         for d in self.drives:
             state = d.node_state if self.sync_count else NodeState.PRE_OPERATIONAL
@@ -581,10 +616,12 @@ class SimulatedRobot:
         if self._t0_mono is not None:
             if self._has_faults:
                 self._update_faults(self.plant.t_s)
-            if self.odrive is None:
+            if not self._profile_drives:
                 self._check_drives(now)
         if self.odrive is not None:  # a board heartbeats from power-on, SYNC or not
             self.odrive.tick(now)
+        if self.cia402 is not None:
+            self.cia402.tick()
         if self._delayed:
             self._release_delayed(now)
         if now >= self._next_hb_s - _TIME_EPS_S:
@@ -619,6 +656,8 @@ class SimulatedRobot:
         for i, f in enumerate(self.faults):
             if f.kind == "push":
                 continue
+            if f.kind in _faults.CIA402_LATCHED:
+                continue  # latched: applied by the CiA 402 drives (sim/cia402.py, tick)
             if f.kind in _faults.ODRIVE_LATCHED or (
                 f.kind == "drive_fault" and self.odrive is not None
             ):

@@ -23,6 +23,10 @@ def adapter_for(cfg: Any) -> DriveAdapter | None:
         from .odrive import adapter_from_config
 
         return adapter_from_config(cfg)
+    if profile == "cia402":
+        from .cia402 import adapter_from_config as cia402_adapter
+
+        return cia402_adapter(cfg)
     from ...errors import ConfigError
 
     raise ConfigError(cfg.source, "drives.profile", f"profile {profile!r} has no adapter here")

@@ -120,6 +120,14 @@ class DriveAdapter(abc.ABC):
     def describe_error(self, axis: int) -> str:
         """A one-line text of the axis's drive error for the FAULT reason."""
 
+    def sync_frame(self, counter: int) -> can.Message | None:
+        """The profile's own SYNC frame for the cycle's counter (None: the project's SYNC)."""
+        return None
+
+    def heartbeat_frame(self) -> can.Message | None:
+        """A heartbeat the profile's drives watch, sent with the controller's (None: none)."""
+        return None
+
     def begin(self, t_s: float) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Start of the cycle at ``t_s`` [s], before its SYNC (default: nothing)."""
 

@@ -24,6 +24,7 @@ from ..protocol.codec import Codec
 from ..protocol.constants import NodeState
 from ..protocol.e2e import ACCEPTED, E2EReceiver, E2EStatus
 from ..protocol.profiles import adapter_for
+from ..protocol.profiles import cia402 as _cia402
 from ..protocol.profiles import odrive as _odrive
 from ..protocol.schedule import CONTROLLER, counter_delta, cycle_counter
 
@@ -60,6 +61,13 @@ def check_bus(
     if isinstance(prof, _odrive.ODriveAdapter):
         for i, a in enumerate(prof.axes):
             od_hb[_odrive.frame_id(a.node_id, _odrive.Cmd.HEARTBEAT)] = i
+    co_ids: dict[int, tuple[str, int]] = {}  # CiA 402: heartbeat / EMCY id → (kind, axis)
+    co_last: dict[tuple[str, int], int] = {}
+    co_n: dict[int, int] = {}
+    if isinstance(prof, _cia402.Cia402Adapter):
+        for i, lk in enumerate(prof.links):
+            co_ids[lk.ids.heartbeat] = ("hb", i)
+            co_ids[lk.ids.emcy] = ("emcy", i)
     drives: dict[str, Any] = {}
     try:
         if sim:
@@ -71,6 +79,9 @@ def check_bus(
             t = threading.Thread(target=robot.run, args=(stop,), daemon=True)
             t.start()
             threads.append(t)
+        co_setup: tuple[dict[str, Any], str | None] = ({}, None)
+        if isinstance(prof, _cia402.Cia402Adapter):  # configure first: then they heartbeat
+            co_setup = _cia402_setup(prof, bus)
         sched = codec.schedule
         sync = codec[sched.sync]
         me = cfg.can.nodes[CONTROLLER]
@@ -85,7 +96,8 @@ def check_bus(
                 break
             if send_sync and now >= next_sync:
                 sync_counter = cycle_counter(k)
-                bus.send(sync.message(sync.encode(k, me)))
+                own_sync = prof.sync_frame(sync_counter) if prof is not None else None
+                bus.send(own_sync if own_sync is not None else sync.message(sync.encode(k, me)))
                 k += 1
                 next_sync += period_ns
                 if next_sync <= now:  # fell behind: skip whole periods
@@ -99,6 +111,14 @@ def check_bus(
                 err, state, _p, _d = prof.codec.decode("Heartbeat", msg.data)  # type: ignore[union-attr]
                 od_hb_n[i] = od_hb_n.get(i, 0) + 1
                 od_last[i] = (err, state)
+                continue
+            co = co_ids.get(msg.arbitration_id)
+            if co is not None and msg.data and not msg.is_remote_frame:
+                if co[0] == "hb":
+                    co_n[co[1]] = co_n.get(co[1], 0) + 1
+                    co_last[co] = msg.data[0]
+                elif len(msg.data) == 8:
+                    co_last[co] = int.from_bytes(msg.data[:2], "little")
                 continue
             mc = codec.by_id.get(msg.arbitration_id)
             if mc is None or msg.is_extended_id:
@@ -145,6 +165,8 @@ def check_bus(
                 hb_count[node] = hb_count.get(node, 0) + 1
         if isinstance(prof, _odrive.ODriveAdapter):
             drives = _odrive_report(prof, cfg, bus, od_hb_n, od_last, duration_s)
+        elif isinstance(prof, _cia402.Cia402Adapter):
+            drives = _cia402_report(prof, co_setup, co_n, co_last, duration_s)
     finally:
         stop.set()
         for t in threads:
@@ -156,7 +178,10 @@ def check_bus(
     nodes = {}
     for name, d in drives.items():  # the drive nodes are the profile's boards
         hb_count[name] = d["heartbeats"]
-        hb_state[name] = int(NodeState.FAULT if d["error"] else NodeState.OPERATIONAL)
+        if d["profile"] == "cia402":  # configured, not started: pre-operational is right
+            hb_state[name] = int(NodeState.FAULT if d["error"] else NodeState.PRE_OPERATIONAL)
+        else:
+            hb_state[name] = int(NodeState.FAULT if d["error"] else NodeState.OPERATIONAL)
     for name, node_id in cfg.can.nodes.items():
         n_hb = hb_count.get(name, 0)
         frames = sum(s["senders"].get(name, 0) for s in per_msg.values())
@@ -247,6 +272,76 @@ def _odrive_report(
     return out
 
 
+def _cia402_setup(prof: _cia402.Cia402Adapter, bus: Any) -> tuple[dict[str, Any], str | None]:
+    """The run's SDO configuration written and read back (nothing is started or enabled:
+    NMT stays pre-operational); a refused write is reported, not raised."""
+    from ..errors import DriveSetupError
+
+    try:
+        return prof.bring_up(bus.send, bus.recv, start=False), None
+    except DriveSetupError as exc:
+        try:
+            return prof.read_only_report(bus.send, bus.recv), str(exc)
+        except DriveSetupError:
+            return {}, str(exc)
+
+
+def _cia402_report(
+    prof: _cia402.Cia402Adapter,
+    setup: tuple[dict[str, Any], str | None],
+    hb_n: dict[int, int],
+    last: dict[tuple[str, int], int],
+    duration_s: float,
+) -> dict[str, Any]:
+    """Each CiA 402 drive: its state, error code and heartbeat consumer as read back after
+    the configuration; ``problems`` lists what refuses arming (docs/DESIGN.md §9.2)."""
+    from ..protocol import cia402 as co
+
+    out: dict[str, Any] = {}
+    report, setup_error = setup
+    for i, a in enumerate(prof.axes):
+        name = f"drive_{a.name}"
+        sv = report.get(name)
+        entry: dict[str, Any] = {
+            "profile": "cia402",
+            "firmware": prof.firmware,
+            "node_id": a.node_id,
+            "heartbeats": hb_n.get(i, 0),
+            "heartbeat_hz": hb_n.get(i, 0) / max(duration_s, 1e-9),
+            "nmt_state": last.get(("hb", i)),
+            "state": None,
+            "error": 0,
+            "error_names": "none",
+            "watchdog_enabled": None,
+            "watchdog_timeout_s": None,
+            "problems": [],
+        }
+        if sv is not None:
+            sw = sv["statusword"]
+            st = co.decode_power_state(sw)
+            entry.update(
+                statusword=sw,
+                state=st.name if st is not None else f"0x{sw:04X}",
+                error=sv["error_code"],
+                error_names=co.emcy_description(sv["error_code"]) if sv["error_code"] else "none",
+                consumer_node_id=sv["consumer_node_id"],
+                consumer_ms=sv["consumer_ms"],
+                producer_ms=sv["producer_ms"],
+                abort_connection=sv["abort_connection"],
+                watchdog_enabled=1 if sv["consumer_ms"] else 0,
+                watchdog_timeout_s=sv["consumer_ms"] / 1000.0,
+            )
+            entry["problems"] = list(sv["problems"])
+        else:
+            entry["problems"].append("supervision not read back")
+        if setup_error is not None and setup_error.startswith(f"drive {a.name} "):
+            entry["problems"].append(setup_error)
+        if not entry["heartbeats"] and sv is not None and sv["producer_ms"] == 0:
+            entry["problems"].append("no heartbeat")
+        out[name] = entry
+    return out
+
+
 def format_check(r: dict[str, Any]) -> str:
     """check_bus's report as a text table (rates in Hz) ending in an OK / NOT OK verdict."""
     lines = [
@@ -280,6 +375,13 @@ def format_check(r: dict[str, Any]) -> str:
                 if wd is None or d["watchdog_timeout_s"] is None
                 else (f"on, {d['watchdog_timeout_s']:g} s" if wd == 1 else "OFF")
             )
+            if d["profile"] == "cia402" and wd is not None:  # heartbeat consumer 0x1016:01
+                wd_text = (
+                    f"consumer 0x{d['consumer_node_id']:02X} {d['consumer_ms']} ms, "
+                    f"producer {d['producer_ms']} ms, 0x6007={d['abort_connection']}"
+                    if wd == 1
+                    else "heartbeat consumer OFF"
+                )
             lines.append(
                 f"  {name:<9} {d['profile']:<7} {d['node_id']:>4}  {d['state'] or '—'!s:<20} "
                 f"{d['error_names']:<24} {wd_text}"

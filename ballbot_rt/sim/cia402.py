@@ -26,7 +26,7 @@ from .cia402_drive import SimulatedCia402Drive
 __all__ = ["KINDS", "Cia402Sim"]
 
 #: fault kinds the CiA 402 drives model
-KINDS = ("silent", "emcy", "drop_out", "heartbeat_loss", "sdo_abort", "push")
+KINDS = ("silent", "emcy", "drop_out", "heartbeat_loss", "sdo_abort", "consumer_off", "push")
 
 
 class _RobotPort:
@@ -103,7 +103,7 @@ class Cia402Sim:
         self.ids = frozenset(ids)
         self._latched: set[int] = set()
         for k, f in enumerate(robot.faults):  # configuration faults act from power-on
-            if f.kind == "sdo_abort":
+            if f.kind in ("sdo_abort", "consumer_off"):
                 self._apply_fault(k, f)
 
     def now(self) -> float:
@@ -147,3 +147,15 @@ class Cia402Sim:
                 d.drop_out()
             elif f.kind == "sdo_abort":
                 d.reject_write(int(f.args["index"]), int(f.args["code"]))
+            elif f.kind == "consumer_off":
+                _consumer_stuck_off(d)
+
+
+def _consumer_stuck_off(d: SimulatedCia402Drive) -> None:
+    """A drive that accepts 0x1016:01 but keeps its heartbeat consumer off (reads 0)."""
+    set_consumer = d._set_consumer
+    d._set_consumer = lambda _value: set_consumer(0)  # type: ignore[method-assign]
+    d._set_consumer(0)
+    d.node.add_read_callback(
+        lambda index, subindex, od: 0 if (index, subindex) == (0x1016, 1) else None
+    )

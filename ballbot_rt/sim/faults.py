@@ -47,6 +47,7 @@ emcy           CiA 402 ``node`` (drive_x) faults with EMCY ``code`` (0x2310: con
 drop_out       CiA 402 ``node`` (drive_x) leaves Operation enabled (no fault, no EMCY), latched
 sdo_abort      CiA 402 ``node`` (drive_x) aborts the start-up SDO write of object ``index``
                (0x6060) with ``code`` (0x06090030: value range exceeded)
+consumer_off   CiA 402 ``node`` (drive_x) keeps its heartbeat consumer 0x1016:01 off
 =============  =========================================================================
 """
 
@@ -97,8 +98,8 @@ COMMAND_MESSAGES = _schedule.COMMAND_MESSAGES
 ODRIVE_KINDS: tuple[str, ...] = ("axis_error", "disarm", "heartbeat_loss", "deaf", "watchdog_off")
 ODRIVE_LATCHED: tuple[str, ...] = ("axis_error", "disarm", "watchdog_off")
 #: Fault kinds of the simulated CiA 402 drives (sim/cia402.py); latched from T on.
-CIA402_KINDS: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort", "heartbeat_loss")
-CIA402_LATCHED: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort")
+CIA402_KINDS: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort", "consumer_off", "heartbeat_loss")
+CIA402_LATCHED: tuple[str, ...] = ("emcy", "drop_out", "sdo_abort", "consumer_off")
 
 
 class _ArgError(Exception):
@@ -321,6 +322,11 @@ FAULT_KINDS: dict[str, _Kind] = {
             "index": (_int_range(0x1000, 0x6FFF), 0x6060),
             "code": (_int_range(1, 0xFFFF_FFFF), 0x0609_0030),
         },
+        latched=True,
+    ),
+    "consumer_off": _Kind(
+        "CiA 402 drive's heartbeat consumer stays off (latched)",
+        {"node": (_choice(*DRIVE_NODES), "drive_x")},
         latched=True,
     ),
     "push": _Kind(

@@ -216,7 +216,7 @@ class Cia402Adapter(DriveAdapter):
         """Decode a TPDO / EMCY / heartbeat into the link's frames."""
         f = self._frames
         lk = self.links[axis]
-        if kind == K_TPDO1 or kind == K_TPDO2:
+        if kind <= K_TPDO2:  # K_TPDO1 or K_TPDO2
             if not self._accepting:
                 f.stale[self._answer[axis]] = True
                 f.frames_late += 1
@@ -338,8 +338,10 @@ class Cia402Adapter(DriveAdapter):
         *,
         poll: Callable[[], object] | None = None,
         timeout_s: float = 0.5,
+        start: bool = True,
     ) -> dict[str, Any]:
-        """SDO configuration of every drive (canopen, real transfers), then NMT start.
+        """SDO configuration of every drive (canopen, real transfers), then NMT start
+        (``start=False``: configured and read back only — ``check``).
 
         A rejected write raises :class:`~ballbot_rt.errors.DriveSetupError` (exit 3)
         before anything is armed. Returns per axis the supervision read back.
@@ -358,7 +360,8 @@ class Cia402Adapter(DriveAdapter):
                     controller_node_id=self.controller_node_id,
                 )
             report = self.read_supervision(net)
-            setup.start_drives(net, tuple(a.node_id for a in self.axes))
+            if start:
+                setup.start_drives(net, tuple(a.node_id for a in self.axes))
             if poll is not None:
                 poll()
         return report

@@ -79,7 +79,7 @@ def check_bus(
             t = threading.Thread(target=robot.run, args=(stop,), daemon=True)
             t.start()
             threads.append(t)
-        co_setup: tuple[dict[str, Any], str | None] = ({}, None)
+        co_setup: tuple[dict[str, Any], dict[str, str]] = ({}, {})
         if isinstance(prof, _cia402.Cia402Adapter):  # configure first: then they heartbeat
             co_setup = _cia402_setup(prof, bus)
         sched = codec.schedule
@@ -272,23 +272,15 @@ def _odrive_report(
     return out
 
 
-def _cia402_setup(prof: _cia402.Cia402Adapter, bus: Any) -> tuple[dict[str, Any], str | None]:
-    """The run's SDO configuration written and read back (nothing is started or enabled:
-    NMT stays pre-operational); a refused write is reported, not raised."""
-    from ..errors import DriveSetupError
-
-    try:
-        return prof.bring_up(bus.send, bus.recv, start=False), None
-    except DriveSetupError as exc:
-        try:
-            return prof.read_only_report(bus.send, bus.recv), str(exc)
-        except DriveSetupError:
-            return {}, str(exc)
+def _cia402_setup(prof: _cia402.Cia402Adapter, bus: Any) -> tuple[dict[str, Any], dict[str, str]]:
+    """The run's SDO configuration written and read back, drive by drive (nothing is
+    started or enabled: NMT stays pre-operational); a refused write is reported."""
+    return prof.configure_each(bus.send, bus.recv)
 
 
 def _cia402_report(
     prof: _cia402.Cia402Adapter,
-    setup: tuple[dict[str, Any], str | None],
+    setup: tuple[dict[str, Any], dict[str, str]],
     hb_n: dict[int, int],
     last: dict[tuple[str, int], int],
     duration_s: float,
@@ -298,7 +290,7 @@ def _cia402_report(
     from ..protocol import cia402 as co
 
     out: dict[str, Any] = {}
-    report, setup_error = setup
+    report, setup_errors = setup
     for i, a in enumerate(prof.axes):
         name = f"drive_{a.name}"
         sv = report.get(name)
@@ -334,8 +326,8 @@ def _cia402_report(
             entry["problems"] = list(sv["problems"])
         else:
             entry["problems"].append("supervision not read back")
-        if setup_error is not None and setup_error.startswith(f"drive {a.name} "):
-            entry["problems"].append(setup_error)
+        if name in setup_errors:
+            entry["problems"].append(setup_errors[name])
         if not entry["heartbeats"] and sv is not None and sv["producer_ms"] == 0:
             entry["problems"].append("no heartbeat")
         out[name] = entry

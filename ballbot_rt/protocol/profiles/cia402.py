@@ -366,6 +366,35 @@ class Cia402Adapter(DriveAdapter):
                 poll()
         return report
 
+    def configure_each(
+        self, send: SendFn, recv: Callable[[float], can.Message | None]
+    ) -> tuple[dict[str, Any], dict[str, str]]:
+        """``check``: configure every drive (not started), each on its own, and read the
+        supervision back; returns (report, refused write per ``drive_<axis>``)."""
+        from ...errors import DriveSetupError
+        from .. import cia402_setup as setup
+
+        errors: dict[str, str] = {}
+        bus = _FnBus(send, recv, None)
+        with contextlib.closing(bus), setup.sdo_network(bus) as net:
+            for a in self.axes:
+                try:
+                    setup.configure_drive(
+                        net,
+                        a.node_id,
+                        self.settings,
+                        axis_name=a.name,
+                        controller_node_id=self.controller_node_id,
+                    )
+                except DriveSetupError as exc:
+                    errors[f"drive_{a.name}"] = str(exc)
+            try:
+                report = self.read_supervision(net)
+            except DriveSetupError as exc:
+                report = {}
+                errors.setdefault("all", str(exc))
+        return report, errors
+
     def read_supervision(self, net: Any) -> dict[str, Any]:
         """Each drive's heartbeat-consumer / producer / 0x6007 settings, state and error."""
         from .. import cia402_setup as setup

@@ -176,6 +176,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.bus_load:
         print_odrive_bus_load()
+        print_cia402_bus_load()
         return 0
     rt = None if args.no_rt else rtsetup.RtOptions(priority=50, lock_memory=False, gc_freeze=True)
     print(f"# bench_loop  (python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
@@ -243,7 +244,28 @@ def main() -> int:
         f"{2 * bl['load_percent']:.1f} % / {2 * bl['load_percent_worst']:.1f} %)"
     )
     print_odrive_bus_load()
+    print_cia402_bus_load()
     return 0
+
+
+def print_cia402_bus_load() -> None:
+    """Bus load of the CiA 402 profile (hw_config/cia402.yaml) at 500 Hz and 1 kHz."""
+    from ballbot_rt.protocol.profiles import cia402
+
+    cfg = load_config(REPO / "hw_config" / "cia402.yaml")
+    codec = Codec.from_config(cfg)
+    print("\n## bus load, CiA 402 profile (hw_config/cia402.yaml)")
+    bl = cia402.bus_load(codec, cfg, 500.0)
+    for f in bl["frames"]:
+        print(f"   {f['name']:<30} {f['bits']:3d} bits ({f['bits_worst']} stuffed)")
+    for rate in (500.0, 1000.0):
+        bl = cia402.bus_load(codec, cfg, rate)
+        print(
+            f"   at {rate:g} Hz, {bl['bitrate'] / 1e6:g} Mbit/s: {bl['bits_per_cycle']} bits per "
+            f"cycle ({bl['bits_per_cycle_worst']} worst) + {bl['heartbeats_per_s']:.0f} "
+            f"heartbeats/s → {bl['load_percent']:.1f} % nominal, "
+            f"{bl['load_percent_worst']:.1f} % worst case"
+        )
 
 
 def print_odrive_bus_load() -> None:

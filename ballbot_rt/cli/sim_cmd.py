@@ -163,6 +163,18 @@ def describe(robot: Any, cfg: HwConfig, bus_text: str) -> str:
             f"  drive profile odrive (CANSimple {o.firmware}): {boards}; heartbeat "
             f"{o.heartbeat_period_s * 1e3:g} ms, watchdog {o.watchdog_timeout_s * 1e3:g} ms",
         )
+    if robot.cia402 is not None:
+        c = cfg.drives.cia402
+        drives = ", ".join(
+            f"{n} = CiA 402 node 0x{d.node_id:02X}"
+            for n, d in zip(robot.cia402.names, robot.cia402.drives, strict=True)
+        )
+        lines.insert(
+            4,
+            f"  drive profile cia402 (CANopen, cyclic synchronous torque): {drives}; "
+            f"configured by the controller over SDO (heartbeat {c.heartbeat_producer_ms} ms, "
+            f"consumer {c.heartbeat_consumer_ms} ms)",
+        )
     return "\n".join(lines)
 
 
@@ -189,6 +201,10 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
         from ..protocol.profiles import odrive
 
         wanted = sorted(set(wanted) | set(odrive.board_rx_ids(cfg)))
+    elif cfg.drives.profile == "cia402":  # NMT, SYNC, RPDOs, SDO requests, our heartbeat
+        from ..protocol.profiles import cia402
+
+        wanted = sorted(set(wanted) | set(cia402.board_rx_ids(cfg)))
     bus = open_bus(
         cfg.can, interface=args.interface, channel=args.channel, can_filters=id_filters(wanted)
     )
@@ -214,6 +230,8 @@ def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
     rejected = st["cmd_bad_crc"] + st["cmd_bad_sender"] + st["cmd_bad_counter"]
     if robot.odrive is not None:  # ODrive boards: Set_Input_Torque frames taken
         st = {**st, "cmd_ok": robot.odrive.stats["torque"]}
+    if robot.cia402 is not None:  # CiA 402 drives: RPDOs taken
+        st = {**st, "cmd_ok": sum(d.stats["rpdo"] for d in robot.cia402.drives)}
     print(
         f"stopped: {robot.sync_count} SYNCs, simulated {robot.t_s:.3f} s, {st['sent']} frames "
         f"sent, {st['cmd_ok']} commands applied, {rejected} rejected"

@@ -118,7 +118,7 @@ def check_bus(
                     co_n[co[1]] = co_n.get(co[1], 0) + 1
                     co_last[co] = msg.data[0]
                 elif len(msg.data) == 8:
-                    co_last[co] = int.from_bytes(msg.data[:2], "little")
+                    co_last[co] = _cia402_emcy_code(msg.data)
                 continue
             mc = codec.by_id.get(msg.arbitration_id)
             if mc is None or msg.is_extended_id:
@@ -270,6 +270,13 @@ def _odrive_report(
         entry["problems"] = problems
         out[name] = entry
     return out
+
+
+def _cia402_emcy_code(data: bytes | bytearray) -> int:
+    """The error code of an EMCY frame (protocol.cia402.decode_emcy)."""
+    from ..protocol.cia402 import decode_emcy
+
+    return decode_emcy(data)[0]
 
 
 def _cia402_setup(prof: _cia402.Cia402Adapter, bus: Any) -> tuple[dict[str, Any], dict[str, str]]:

@@ -68,39 +68,18 @@ def check_drive_ids(cfg: HwConfig) -> None:
 
 
 def _check_cia402_ids(cfg: HwConfig) -> None:
-    """The CiA 402 id plan (protocol.cia402.cia402_can_ids) against can.ids; the CiA SYNC
-    on the project's SYNC id is the plan (it replaces the project's SYNC, §9.2)."""
-    from ..errors import ProtocolError
-    from ..protocol.cia402 import COB_ID_SYNC, cia402_can_ids
+    """The CiA 402 id plan against can.ids (protocol.profiles.cia402.id_plan_problem)."""
+    from ..protocol.profiles.cia402 import id_plan_problem
 
-    src = cfg.source
     axes = cfg.drives.axes
-    for name, ax in axes.items():
-        if not 1 <= ax.node_id <= 127:
-            raise ConfigError(
-                src, f"drives.axes.{name}.node_id", f"CANopen node ids are 1..127, got {ax.node_id}"
-            )
-    try:
-        plan = cia402_can_ids(
-            tuple(a.node_id for a in axes.values()),
-            cfg.drives.cia402.controller_node_id,
-            tuple(axes),
-        )
-    except ProtocolError as exc:
-        raise ConfigError(src, "drives.axes", str(exc)) from None
-    by_id = {v: k for k, v in cfg.can.ids.items()}
-    sync_name = next((k for k, v in cfg.can.ids.items() if v == COB_ID_SYNC), None)
-    for can_id, what in plan.items():
-        other = by_id.get(can_id)
-        if other is None or (can_id == COB_ID_SYNC and other == sync_name == "SYNC"):
-            continue
-        raise ConfigError(
-            src, "drives.axes", f"{what} has CAN id 0x{can_id:03X}, the id of can.ids.{other}"
-        )
-    if cfg.can.ids.get("SYNC", COB_ID_SYNC) != COB_ID_SYNC:
-        raise ConfigError(
-            src, "can.ids.SYNC", f"the CiA 402 profile's SYNC is 0x{COB_ID_SYNC:03X} (CiA 301)"
-        )
+    problem = id_plan_problem(
+        cfg.can.ids,
+        {n: a.node_id for n, a in axes.items()},
+        cfg.drives.cia402.controller_node_id,
+    )
+    if problem is not None:
+        key, text = problem
+        raise ConfigError(cfg.source, key, text)
 
 
 def check_bus_load(cfg: HwConfig) -> None:

@@ -19,7 +19,7 @@ from typing import Any
 
 import can
 
-from ..protocol.cia402 import COB_ID_SYNC, Cia402Ids
+from ..protocol.cia402 import COB_ID_SYNC, Cia402Ids, Od
 from ..protocol.profiles.odrive import axes_from_config
 from .cia402_drive import SimulatedCia402Drive
 
@@ -157,5 +157,7 @@ def _consumer_stuck_off(d: SimulatedCia402Drive) -> None:
     d._set_consumer = lambda _value: set_consumer(0)  # type: ignore[method-assign]
     d._set_consumer(0)
     d.node.add_read_callback(
-        lambda index, subindex, od: 0 if (index, subindex) == (0x1016, 1) else None
+        lambda index, subindex, od: (
+            0 if (index, subindex) == (Od.CONSUMER_HEARTBEAT_TIME, 1) else None
+        )
     )

@@ -56,6 +56,7 @@ __all__ = [
     "Cia402Adapter",
     "adapter_from_config",
     "bus_load",
+    "id_plan_problem",
     "profile_frame_ids",
 ]
 
@@ -89,6 +90,29 @@ def profile_frame_ids(
     names = tuple(nodes)
     plan = cia402_can_ids(tuple(nodes.values()), controller_node_id, names)
     return {role: can_id for can_id, role in plan.items()}
+
+
+def id_plan_problem(
+    can_ids: Mapping[str, int], nodes: Mapping[str, int], controller_node_id: int
+) -> tuple[str, str] | None:
+    """(config key, text) of the first clash of the CiA 402 id plan with ``can.ids``, else
+    None. The CiA SYNC on the project's SYNC id is the plan (it replaces that SYNC, §9.2)."""
+    for name, node in nodes.items():
+        if not 1 <= node <= 127:
+            return f"drives.axes.{name}.node_id", f"CANopen node ids are 1..127, got {node}"
+    try:
+        plan = cia402_can_ids(tuple(nodes.values()), controller_node_id, tuple(nodes))
+    except ProtocolError as exc:
+        return "drives.axes", str(exc)
+    if can_ids.get("SYNC", COB_ID_SYNC) != COB_ID_SYNC:
+        return "can.ids.SYNC", f"the CiA 402 profile's SYNC is 0x{COB_ID_SYNC:03X} (CiA 301)"
+    by_id = {v: k for k, v in can_ids.items()}
+    for can_id, what in plan.items():
+        other = by_id.get(can_id)
+        if other is None or (can_id == COB_ID_SYNC and other == "SYNC"):
+            continue
+        return "drives.axes", f"{what} has CAN id 0x{can_id:03X}, the id of can.ids.{other}"
+    return None
 
 
 class Cia402Adapter(DriveAdapter):

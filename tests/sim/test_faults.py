@@ -180,6 +180,11 @@ def test_every_kind_is_documented_and_tested():
         "heartbeat_loss",
         "deaf",
         "watchdog_off",
+        # the CiA 402 drives' kinds: tests/runtime/test_cia402_run.py (end to end)
+        "emcy",
+        "drop_out",
+        "sdo_abort",
+        "consumer_off",
     }
     assert set(FAULT_KINDS) == tested
 

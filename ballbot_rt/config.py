@@ -141,6 +141,8 @@ class SafetyConfig:
     sensor_max_angle_deg: float = _f(default=32.0, gt=0.0, le=32.767)
     sensor_max_rate_dps: float = _f(default=300.0, gt=0.0, le=327.67)
     sensor_max_ball_speed_radps: float = _f(default=30.0, gt=0.0, le=32.767)
+    # |yaw rate| beyond: implausible (wire ±327.67 °/s; a spinning ballbot stays far below)
+    sensor_max_yaw_rate_dps: float = _f(default=300.0, gt=0.0, le=327.67)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -203,6 +205,11 @@ class SimConfig:
     fall_tilt_deg: float = _f(default=30.0, gt=0.0, le=90.0)
     # (x, y) body angles at start
     initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
+    # body yaw at start (docs/DESIGN.md §8.1): the plan's world frame is the IMU's yaw 0
+    initial_yaw_deg: float = _f(default=0.0, ge=-180.0, le=180.0)
+    # IMU yaw errors (own noise stream: the pitch/roll noise sequence is unchanged)
+    imu_yaw_noise_deg: float = _f(default=0.0, ge=0.0, le=10.0)
+    imu_yaw_rate_noise_dps: float = _f(default=0.0, ge=0.0, le=100.0)
     faults: list[FaultSpec] = _f(default=[])
 
 

@@ -68,6 +68,7 @@ safety:
   sensor_max_angle_deg: 32.0        # |pitch|, |roll| beyond: IMU saturated (wire ±32.767°)
   sensor_max_rate_dps: 300.0        # |body rate| beyond: implausible
   sensor_max_ball_speed_radps: 30.0 # |ball rate| beyond: implausible (≈ 3.2 m/s)
+  sensor_max_yaw_rate_dps: 300.0    # |yaw rate| beyond: implausible
 
 can:
   interface: socketcan      # the robot; tests and --sim use the in-process virtual bus
@@ -116,4 +117,7 @@ sim:
   friction_scale: 1.0
   fall_tilt_deg: 30.0
   initial_tilt_deg: [0.0, 0.0]
+  initial_yaw_deg: 0.0      # body yaw at start; plans are in the frame of the IMU's yaw 0
+  imu_yaw_noise_deg: 0.0    # yaw noise/rate noise: off so the planar lockstep run is unchanged
+  imu_yaw_rate_noise_dps: 0.0
   faults: []

@@ -384,6 +384,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 faults=opts.sim_faults,
                 seed=opts.seed,
                 codec=codec,
+                truth_rows=tel.capacity,
                 **({"clock": sim_view.now_s} if sim_view is not None else {}),
             )
         # From the moment the run dir exists a SIGINT/SIGTERM is the run's controlled stop
@@ -627,11 +628,32 @@ def build_summary(
     if robot is not None:
         summary["sim_truth"] = {
             "position_m": list(robot.plant.world_position_m()),
+            "yaw_deg": math.degrees(robot.plant.yaw_rad()),
+            **sim_truth_tracking(robot, a, tracking),
             "fallen": bool(robot.fallen),
             "drives_enabled": [bool(d.enabled) for d in robot.drives],
             "stats": dict(robot.stats),
         }
     return summary
+
+
+def sim_truth_tracking(robot: Any, a: dict[str, np.ndarray], tracking: np.ndarray) -> dict[str, Any]:
+    """The plan judged by the plant (docs/DESIGN.md §8.4): its world position at each SYNC,
+    relative to where it stood at the controller's origin cycle (the first with every answer
+    fresh), against the cycle's ``pos_ref`` — max over TRACK/HOLD, and at the last HOLD cycle."""
+    n = len(a["t"])
+    truth = robot.truth_pos_m
+    fresh = np.flatnonzero(a["valid_mask"][:n] == (1 << len(robot.codec.schedule.answers)) - 1)
+    if n == 0 or truth.shape[0] < n or robot.sync_count < n or fresh.size == 0:
+        return {"max_tracking_error_m": None, "final_position_error_m": None, "origin_m": None}
+    origin = truth[fresh[0]]
+    err = np.hypot(*(truth[:n] - origin - a["pos_ref"]).T)
+    hold = np.flatnonzero(a["state"] == State.HOLD)
+    return {
+        "origin_m": origin.tolist(),
+        "max_tracking_error_m": float(err[tracking].max()) if tracking.any() else None,
+        "final_position_error_m": float(err[hold[-1]]) if hold.size else None,
+    }
 
 
 def host_stalls_summary(clock: SimTimeClock, cfg: HwConfig) -> dict[str, Any]:

@@ -66,7 +66,7 @@ NODE_MESSAGES: Mapping[str, tuple[str, ...]] = {
 }
 #: The measurement signals in each node's cyclic answers (checked against the DBC).
 MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
-    "imu": ("Pitch", "Roll", "PitchRate", "RollRate"),
+    "imu": ("Pitch", "Roll", "Yaw", "PitchRate", "RollRate", "YawRate"),
     "drive_x": ("Position", "Velocity"),
     "drive_y": ("Position", "Velocity"),
 }

@@ -76,6 +76,7 @@ class CycleFrames:
         "crc_errors",
         "dphi_x",
         "dphi_y",
+        "dyaw",
         "drive_state_x",
         "drive_state_y",
         "dtheta_x",
@@ -102,6 +103,7 @@ class CycleFrames:
         "unknown_frames",
         "wrong_sender",
         "wrong_sender_id",
+        "yaw",
     )
 
     def __init__(self, n_nodes: int) -> None:
@@ -111,6 +113,8 @@ class CycleFrames:
         self.fresh_mask = 0
         self.phi_x = self.phi_y = 0.0
         self.dphi_x = self.dphi_y = 0.0
+        self.yaw = 0.0  # body yaw ψ [rad], in [−π, π) (the wire's binary angle)
+        self.dyaw = 0.0  # body gyro rate about the body z axis [rad/s]
         self.theta_x = self.theta_y = 0.0
         self.dtheta_x = self.dtheta_y = 0.0
         self.imu_valid = False
@@ -343,10 +347,12 @@ class ControllerLink:
             if kind == _K_IMU_ANGLES:
                 f.phi_x = values[3] * _DEG
                 f.phi_y = values[4] * _DEG
-                f.imu_valid = bool(values[5] & IMU_STATUS_VALID)
-            elif kind == _K_IMU_RATES:
+                f.yaw = values[5] * _DEG
+                f.imu_valid = bool(values[6] & IMU_STATUS_VALID)
+            elif kind == _K_IMU_RATES:  # body gyro rates (DBC comments, docs/DESIGN.md §8)
                 f.dphi_x = values[3] * _DEG
                 f.dphi_y = values[4] * _DEG
+                f.dyaw = values[5] * _DEG
             elif kind == _K_DRIVE_X:
                 f.theta_x = values[3] * self._counts_to_rad
                 f.dtheta_x = values[4]

@@ -56,6 +56,8 @@ from .states import State, StateMachine
 from .telemetry import Telemetry
 
 LINGER_CYCLES = 2
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 ARM_MARGIN_S = 1.0  # telemetry capacity margin beyond the planned duration  # mutate: equivalent[1.0 → 2.0] — a larger buffer only
 
 # --- run description ---------------------------------------------------------------------
@@ -198,6 +200,11 @@ class ControlLoop:
         self.ref = _Reference()
         self._origin_x = self._origin_y = 0.0  # floor position of the first valid frames
         self._have_origin = False
+        # World-frame odometry (docs/DESIGN.md §8.2): Θ_w = θ + cw, cw += (R(ψ) − I) Δθ —
+        # exactly 0.0 while ψ ≡ 0, so the planar run's numbers are unchanged bit for bit.
+        self._cw_x = self._cw_y = 0.0
+        self._th_prev_x = self._th_prev_y = 0.0  # θ of the last cycle (after the origin)
+        self._yaw_prev = 0.0
         self._t_track = 0.0
         self._final_err = math.nan
         self._estop_repeat = False
@@ -244,6 +251,7 @@ class ControlLoop:
         hb_every = self._hb_every
         rows = self._rows
         last_row = self._plan_rows - 1
+        cos, sin = math.cos, math.sin
         BALANCE, TRACK, HOLD, STOP, FAULT = (
             State.BALANCE, State.TRACK, State.HOLD, State.STOP, State.FAULT,
         )  # fmt: skip
@@ -290,17 +298,41 @@ class ControlLoop:
                 # --- measurements and the reference -----------------------------------------
                 if not self._have_origin and f.fresh_mask == 0b1111:
                     self._set_origin(f)
+                # World frame (docs/DESIGN.md §8.2): R(ψ) = [[c, −s], [s, c]] turns body axes
+                # into the world; Θ_w = θ + cw is the odometry's world-frame ball angle.
+                yaw = f.yaw
+                c_psi = cos(yaw)
+                s_psi = sin(yaw)
+                th_x, th_y = f.theta_x, f.theta_y
+                if self._have_origin:
+                    yaw_prev = self._yaw_prev
+                    if yaw != 0.0 or yaw_prev != 0.0:  # Θ_w += R(ψ_mid) Δθ
+                        dpsi = yaw - yaw_prev  # unwrapped across ±π
+                        if dpsi >= _PI:
+                            dpsi -= _TWO_PI
+                        elif dpsi < -_PI:
+                            dpsi += _TWO_PI
+                        psi_mid = yaw_prev + 0.5 * dpsi
+                        cm1 = cos(psi_mid) - 1.0
+                        s_mid = sin(psi_mid)
+                        dx = th_x - self._th_prev_x
+                        dy = th_y - self._th_prev_y
+                        self._cw_x += cm1 * dx - s_mid * dy
+                        self._cw_y += s_mid * dx + cm1 * dy
+                    self._th_prev_x, self._th_prev_y, self._yaw_prev = th_x, th_y, yaw
+                thw_x = th_x + self._cw_x
+                thw_y = th_y + self._cw_y
                 origin_x, origin_y = self._origin_x, self._origin_y
-                pos_x = r_ball * (f.theta_x + f.phi_x) - origin_x
-                pos_y = r_ball * (f.theta_y + f.phi_y) - origin_y
+                pos_x = r_ball * (thw_x + (c_psi * f.phi_x - s_psi * f.phi_y)) - origin_x
+                pos_y = r_ball * (thw_y + (s_psi * f.phi_x + c_psi * f.phi_y)) - origin_y
                 if sm.state is TRACK:  # the plan row of this cycle (θ relative to its start)
                     i = int((t - self._t_track) * rate_hz + 0.5)
                     (
-                        ref.phi_x, ref.phi_y, ref.dphi_x, ref.dphi_y, th_x, th_y,
+                        ref.phi_x, ref.phi_y, ref.dphi_x, ref.dphi_y, p_th_x, p_th_y,
                         ref.dth_x, ref.dth_y, ref.tau_x, ref.tau_y,
                     ) = rows[i if i < last_row else last_row]  # fmt: skip
-                    ref.th_x = ref.th0_x + th_x
-                    ref.th_y = ref.th0_y + th_y
+                    ref.th_x = ref.th0_x + p_th_x
+                    ref.th_y = ref.th0_y + p_th_y
                 pos_ref_x = r_ball * (ref.th_x + ref.phi_x) - origin_x
                 pos_ref_y = r_ball * (ref.th_y + ref.phi_y) - origin_y
                 track_err = math.hypot(pos_x - pos_ref_x, pos_y - pos_ref_y)
@@ -331,13 +363,27 @@ class ControlLoop:
                     or state is HOLD
                     or (state is STOP and not sm.done)
                 ):
+                    # The world-frame references into body axes, R(−ψ) v = (c vx + s vy,
+                    # −s vx + c vy) (§8.2); the ball-angle reference so that θ_p − θ is the
+                    # world error R(−ψ)(θ_ref − Θ_w) in body axes. With ψ = 0 every term is
+                    # the reference itself, exactly.
                     cx = update_x(
-                        f.phi_x, f.dphi_x, f.theta_x, f.dtheta_x,
-                        ref.phi_x, ref.dphi_x, ref.th_x, ref.dth_x, ref.tau_x,
-                    )  # fmt: skip
+                        f.phi_x, f.dphi_x, th_x, f.dtheta_x,
+                        c_psi * ref.phi_x + s_psi * ref.phi_y,
+                        c_psi * ref.dphi_x + s_psi * ref.dphi_y,
+                        (c_psi * ref.th_x + s_psi * ref.th_y)
+                        + (th_x - (c_psi * thw_x + s_psi * thw_y)),
+                        c_psi * ref.dth_x + s_psi * ref.dth_y,
+                        c_psi * ref.tau_x + s_psi * ref.tau_y,
+                    )
                     cy = update_y(
-                        f.phi_y, f.dphi_y, f.theta_y, f.dtheta_y,
-                        ref.phi_y, ref.dphi_y, ref.th_y, ref.dth_y, ref.tau_y,
+                        f.phi_y, f.dphi_y, th_y, f.dtheta_y,
+                        c_psi * ref.phi_y - s_psi * ref.phi_x,
+                        c_psi * ref.dphi_y - s_psi * ref.dphi_x,
+                        (c_psi * ref.th_y - s_psi * ref.th_x)
+                        + (th_y - (c_psi * thw_y - s_psi * thw_x)),
+                        c_psi * ref.dth_y - s_psi * ref.dth_x,
+                        c_psi * ref.tau_y - s_psi * ref.tau_x,
                     )  # fmt: skip
                     scale = sm.current_scale(t)
                     if scale != 1.0:
@@ -458,7 +504,7 @@ class ControlLoop:
             c_t, c_state, c_enable, c_valid, c_flate, c_fmiss, c_crc,
             phi_x, phi_y, dphi_x, dphi_y, th_x, th_y, dth_x, dth_y, p_x, p_y,
             phir_x, phir_y, phic_x, phic_y, thr_x, thr_y, posr_x, posr_y,
-            cur_x, cur_y, ds_x, ds_y,
+            cur_x, cur_y, ds_x, ds_y, c_yaw, c_dyaw,
         ) = self._cols  # fmt: skip
         c_t[k] = t
         c_state[k] = int(sm.state)
@@ -494,14 +540,20 @@ class ControlLoop:
         cur_y[k] = cy
         ds_x[k] = f.drive_state_x
         ds_y[k] = f.drive_state_y
+        c_yaw[k] = f.yaw
+        c_dyaw[k] = f.dyaw
 
     # --- transitions (rare: not on the per-cycle path) ---------------------------------------
 
     def _set_origin(self, f: CycleFrames) -> None:
-        """The floor origin: where the robot stands when all four frames first arrive."""
+        """The floor origin: where the robot stands when all four frames first arrive
+        (world frame: the IMU's yaw 0, docs/DESIGN.md §8.2); odometry starts here."""
         r_ball = self._r_ball_m
-        self._origin_x = r_ball * (f.theta_x + f.phi_x)
-        self._origin_y = r_ball * (f.theta_y + f.phi_y)
+        c, s = math.cos(f.yaw), math.sin(f.yaw)
+        self._origin_x = r_ball * (f.theta_x + (c * f.phi_x - s * f.phi_y))
+        self._origin_y = r_ball * (f.theta_y + (s * f.phi_x + c * f.phi_y))
+        self._th_prev_x, self._th_prev_y, self._yaw_prev = f.theta_x, f.theta_y, f.yaw
+        self._cw_x = self._cw_y = 0.0
         self._have_origin = True
 
     def _entered(self, new: State, prev: State, t: float, f: CycleFrames, track_err: float) -> None:
@@ -510,12 +562,12 @@ class ControlLoop:
         if new is State.BALANCE:
             # Station keeping where the robot stands; controller from rest.
             self.ctrl.reset(0.0, 0.0)
-            ref.th_x, ref.th_y = f.theta_x, f.theta_y
+            ref.th_x, ref.th_y = f.theta_x + self._cw_x, f.theta_y + self._cw_y  # Θ_w
             ref.phi_x = ref.phi_y = ref.dphi_x = ref.dphi_y = 0.0
             ref.dth_x = ref.dth_y = ref.tau_x = ref.tau_y = 0.0
         elif new is State.TRACK:
-            # The plan starts here, relative to the current position.
-            ref.th0_x, ref.th0_y = f.theta_x, f.theta_y
+            # The plan starts here, relative to the current position (world frame).
+            ref.th0_x, ref.th0_y = f.theta_x + self._cw_x, f.theta_y + self._cw_y
             self._t_track = t
             self._plan_row(0)
         elif new is State.HOLD:
@@ -572,7 +624,7 @@ class ControlLoop:
             "phi_x", "phi_y", "dphi_x", "dphi_y", "theta_x", "theta_y", "dtheta_x", "dtheta_y",
             "pos_x", "pos_y", "phi_ref_x", "phi_ref_y", "phi_c_x", "phi_c_y",
             "theta_ref_x", "theta_ref_y", "pos_ref_x", "pos_ref_y",
-            "current_cmd_x", "current_cmd_y", "drive_state_x", "drive_state_y",
+            "current_cmd_x", "current_cmd_y", "drive_state_x", "drive_state_y", "yaw", "dyaw",
         )  # fmt: skip
         self._cols = tuple(v[n] for n in names)
 

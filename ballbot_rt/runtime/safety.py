@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 DRIVE_STATE_FAULT = int(DriveState.FAULT)  # plain ints: compared on the per-cycle path
 NODE_STATE_FAULT = int(NodeState.FAULT)
+_YAW_MAX_RAD = math.pi  # a yaw is an angle in [−π, π): beyond it (or NaN) is no reading
 
 #: Relative tolerance for "the plan was made for this model" (the planner stores the exact
 #: floats it used; anything beyond rounding is another robot).
@@ -90,6 +91,7 @@ class SafetyMonitor:
         "_invalid_run",
         "_max_angle_rad",
         "_max_ball_radps",
+        "_max_yaw_rate_radps",
         "_max_rate_radps",
         "_max_track_m",
         "_names",
@@ -129,6 +131,7 @@ class SafetyMonitor:
         self._max_angle_rad = math.radians(s.sensor_max_angle_deg)
         self._max_rate_radps = math.radians(s.sensor_max_rate_dps)
         self._max_ball_radps = s.sensor_max_ball_speed_radps
+        self._max_yaw_rate_radps = math.radians(s.sensor_max_yaw_rate_dps)
         self._invalid_run = [0] * len(message_names)
         self._stale_run = [0] * len(message_names)
         self._overrun_run = 0
@@ -283,9 +286,14 @@ class SafetyMonitor:
         amax = self._max_angle_rad
         if fresh[0] and not (abs(f.phi_x) <= amax and abs(f.phi_y) <= amax):
             return _value_reason(self._names[0], f.phi_x, f.phi_y, math.degrees(amax), "°")
+        if fresh[0] and not abs(f.yaw) <= _YAW_MAX_RAD:  # the wire cannot say more; NaN
+            return _value_reason(self._names[0], f.yaw, f.yaw, 180.0, "° (yaw)")
         rmax = self._max_rate_radps
         if fresh[1] and not (abs(f.dphi_x) <= rmax and abs(f.dphi_y) <= rmax):
             return _value_reason(self._names[1], f.dphi_x, f.dphi_y, math.degrees(rmax), "°/s")
+        ymax = self._max_yaw_rate_radps
+        if fresh[1] and not abs(f.dyaw) <= ymax:
+            return _value_reason(self._names[1], f.dyaw, f.dyaw, math.degrees(ymax), "°/s (yaw)")
         bmax = self._max_ball_radps
         if fresh[2] and not (abs(f.dtheta_x) <= bmax and math.isfinite(f.theta_x)):
             return _value_reason(self._names[2], f.theta_x, f.dtheta_x, bmax, "rad/s")

@@ -41,11 +41,11 @@ PLANE_COLUMNS: dict[str, tuple[str, str]] = {
     "dphi": ("f8", "rad/s, measured body rate"),
     "theta": ("f8", "rad, measured ball angle relative to the body (encoder)"),
     "dtheta": ("f8", "rad/s, measured ball rate"),
-    "pos": ("f8", "m, floor position r(θ+φ) relative to the start of the run"),
-    "phi_ref": ("f8", "rad, commanded body angle φ_d = φ_p + φ_c (Eq. 15)"),
-    "phi_c": ("f8", "rad, tracking compensation φ_c (Eq. 15)"),
-    "theta_ref": ("f8", "rad, ball-angle reference θ_p (plan + offset)"),
-    "pos_ref": ("f8", "m, floor-position reference"),
+    "pos": ("f8", "m, floor position, world frame (odometry r(Θ_w + R(ψ)φ)) relative to the start"),
+    "phi_ref": ("f8", "rad, commanded body angle φ_d = φ_p + φ_c (Eq. 15), body axes"),
+    "phi_c": ("f8", "rad, tracking compensation φ_c (Eq. 15), body axes"),
+    "theta_ref": ("f8", "rad, ball-angle reference θ_p (plan + offset), world frame"),
+    "pos_ref": ("f8", "m, floor-position reference, world frame"),
     "current_cmd": ("f8", "A, current command sent to the drive"),
     "drive_state": ("i1", "DriveState reported by the drive (0 off, 1 on, 2 fault)"),
 }
@@ -61,6 +61,8 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
     "frames_late": ("i2", "cyclic frames of an earlier cycle received this cycle"),
     "frames_missing": ("i2", "cyclic frames not received valid by the sensor deadline"),
     "crc_errors": ("i2", "frames with a bad CRC this cycle"),
+    "yaw": ("f8", "rad, measured body yaw ψ in [−π, π) (IMU; the world frame is ψ = 0)"),
+    "dyaw": ("f8", "rad/s, measured body yaw rate (gyro, body z)"),
 }
 
 

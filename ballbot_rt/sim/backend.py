@@ -10,8 +10,9 @@ plant only through :class:`PlantBackend`, so the same node layer serves every pl
   drive's encoder measures (§8: the drives act about the body's x and y axes);
 * ``imu_truth``: the true attitude (ZYX yaw, pitch, roll) and body gyro rates, before the
   IMU model adds bias, noise and latency;
-* ``world_position_m``: where the ball is on the floor, world frame (the truth the run's
-  ``summary.json`` ``sim_truth`` reports).
+* ``world_position_m``, ``yaw_rad``: where the ball is on the floor, world frame, and the
+  body's yaw (the truth the run's ``summary.json`` ``sim_truth`` reports);
+* ``spec.i_yaw_kgm2``: the body's yaw inertia (the ``spin`` fault's servo scales by it).
 
 :func:`make_plant` builds the backend the config names.
 """
@@ -78,6 +79,10 @@ class PlantBackend(Protocol):
 
     def world_position_m(self) -> tuple[float, float]:
         """Ball position on the floor, world frame [m]."""
+        ...
+
+    def yaw_rad(self) -> float:
+        """Body yaw about the vertical [rad], unwrapped."""
         ...
 
 

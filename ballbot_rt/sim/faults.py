@@ -36,6 +36,10 @@ flood          every cycle ``count`` (8) junk frames of ``dlc`` (8) bytes on ``i
                above every protocol id)
 push           external torque ``torque`` N·m (30) on the body about ``axis`` (x) for
                ``duration`` s (0.1)
+spin           a yaw disturbance that spins the body at about ``rate`` rad/s (1) for
+               ``duration``: a torque servo on the plant's yaw rate, I_yaw (rate − ψ̇) /
+               SPIN_SERVO_S, at most SPIN_MAX_TORQUE_NM; released at the end (the body
+               then keeps whatever yaw rate its joint friction leaves it)
 =============  =========================================================================
 """
 
@@ -101,6 +105,9 @@ MAX_PUSH_TORQUE_NM = 10000.0  # far beyond a fall; keeps the plant's arithmetic 
 MAX_PUSH_DURATION_S = 10.0
 MAX_LATENCY_MS = 1000.0
 MAX_SPOOF_CURRENT_A = 1000.0  # the wire saturates at ±32.767 A anyway
+MAX_SPIN_RATE_RADPS = 10.0  # far beyond the IMU's yaw-rate range (±327.67 °/s ≈ 5.7 rad/s)
+SPIN_SERVO_S = 0.1  # the spin fault's yaw-rate servo time constant [s]
+SPIN_MAX_TORQUE_NM = 100.0  # … and its torque bound [N·m]
 
 
 def _number(v: Any) -> float:
@@ -265,6 +272,10 @@ FAULT_KINDS: dict[str, _Kind] = {
             "axis": (_choice("x", "y"), "x"),
             "duration": (_bounded(0.0, MAX_PUSH_DURATION_S, " s", lo_open=True), 0.1),
         },
+    ),
+    "spin": _Kind(
+        "yaw disturbance spinning the body at about rate rad/s",
+        {"rate": (_bounded(-MAX_SPIN_RATE_RADPS, MAX_SPIN_RATE_RADPS, " rad/s"), 1.0)},
     ),
 }
 

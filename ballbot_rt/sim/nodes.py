@@ -54,7 +54,7 @@ from ..protocol.schedule import CONTROLLER, counter_delta
 from . import faults as _faults
 from .backend import PlantBackend, make_plant
 from .faults import Fault
-from .plant import ImuModel, encoder_counts
+from .plant import ImuModel, ImuSample, encoder_counts
 
 __all__ = ["DriveNode", "SimulatedRobot"]
 
@@ -129,6 +129,7 @@ class SimulatedRobot:
         seed: int | None = None,
         codec: Codec | None = None,
         clock: Callable[[], float] = time.monotonic,
+        truth_rows: int = 0,
     ) -> None:
         self.bus = bus
         self.cfg = cfg
@@ -139,9 +140,13 @@ class SimulatedRobot:
         self.faults: tuple[Fault, ...] = _faults.faults_from_config(cfg) + _faults.as_faults(
             faults, cfg
         )
-        streams = np.random.SeedSequence(self.seed).spawn(1 + len(self.faults))
+        seeds = np.random.SeedSequence(self.seed)
+        streams = seeds.spawn(1 + len(self.faults))
+        (yaw_stream,) = seeds.spawn(1)  # spawned after the others: their draws are unchanged
         self.plant: PlantBackend = make_plant(cfg)
-        self.imu = ImuModel.from_config(cfg, np.random.default_rng(streams[0]))
+        self.imu = ImuModel.from_config(
+            cfg, np.random.default_rng(streams[0]), np.random.default_rng(yaw_stream)
+        )
         # one RNG stream per fault (by identity: two equal faults still draw independently)
         self._fault_rng = {
             id(f): np.random.default_rng(s) for f, s in zip(self.faults, streams[1:], strict=True)
@@ -217,6 +222,8 @@ class SimulatedRobot:
         )
         _faults.check_fault_targets(self.faults, self.codec)
         self._pushes = [f for f in self.faults if f.kind == "push"]
+        self._spins = [f for f in self.faults if f.kind == "spin"]
+        self._yaw_truth = ImuSample()  # scratch for the spin servo's yaw rate (no allocation)
         self._has_faults = bool(self.faults)
         self._active: dict[str, list[Fault]] = {n: [] for n in _faults.SIM_NODES}
         self._bus_faults: list[Fault] = []  # spoof, flood (not tied to a node)
@@ -225,6 +232,10 @@ class SimulatedRobot:
         self._keep_last = any(f.kind == "stale" for f in self.faults)
         self._delayed: list[tuple[float, can.Message]] = []  # (due, frame): latency fault
         self._frozen: dict[str, tuple[float, ...]] = {}
+        # The plant's world position at each SYNC (row = SYNC index), preallocated: the
+        # run's summary judges tracking by it (``summary.json`` ``sim_truth``).
+        self.truth_pos_m = np.zeros((max(0, int(truth_rows)), 2))
+        self._truth_rows = self.truth_pos_m.shape[0]
 
     # --- public API ---------------------------------------------------------------------
 
@@ -308,6 +319,9 @@ class SimulatedRobot:
                 self._t0_mono = mono
             self._advance_to_mono(mono)
             now = mono
+        i = self.sync_count
+        if i < self._truth_rows:
+            self.truth_pos_m[i] = self.plant.world_position_m()
         self.sync_count += 1
         self.sync_counter = counter
         t = self.plant.t_s
@@ -398,18 +412,24 @@ class SimulatedRobot:
         s = self.imu.sample(self.plant)
         pitch = s.pitch_rad * _DEG
         roll = s.roll_rad * _DEG
+        yaw = s.yaw_rad * _DEG  # in [−180°, 180°): the wire's binary angle wraps there
         dpitch = s.pitch_rate_radps * _DEG
         droll = s.roll_rate_radps * _DEG
+        dyaw = s.yaw_rate_radps * _DEG
         if self._has_faults and self._active["imu"]:
-            pitch, roll, dpitch, droll = self._frozen_values("imu", (pitch, roll, dpitch, droll))
-            self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, IMU_STATUS_VALID))
-            self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll))
+            pitch, roll, yaw, dpitch, droll, dyaw = self._frozen_values(
+                "imu", (pitch, roll, yaw, dpitch, droll, dyaw)
+            )
+            self._emit_faulty(
+                "imu", self._m_angles, counter, (pitch, roll, yaw, IMU_STATUS_VALID)
+            )
+            self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll, dyaw))
         else:
             self._send(
                 self._m_angles,
-                self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID),
+                self._m_angles.encode(counter, imu_id, pitch, roll, yaw, IMU_STATUS_VALID),
             )
-            self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
+            self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll, dyaw))
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod
         plant = self.plant
@@ -480,19 +500,35 @@ class SimulatedRobot:
     # --- real time --------------------------------------------------------------------
 
     def _advance(self, n: int) -> None:
-        if self._pushes:
+        if self._pushes or self._spins:
             plant = self.plant
             for _ in range(n):
                 t = plant.t_s
-                tau = [0.0, 0.0]
-                for f in self._pushes:
-                    if f.active(t):
-                        tau[0 if f.args["axis"] == "x" else 1] += f.args["torque"]
-                plant.set_body_torque(0, tau[0])
-                plant.set_body_torque(1, tau[1])
+                if self._pushes:
+                    tau = [0.0, 0.0]
+                    for f in self._pushes:
+                        if f.active(t):
+                            tau[0 if f.args["axis"] == "x" else 1] += f.args["torque"]
+                    plant.set_body_torque(0, tau[0])
+                    plant.set_body_torque(1, tau[1])
+                if self._spins:
+                    plant.set_body_torque(2, self._spin_torque(t))
                 plant.step()
         else:
             self.plant.advance(n)
+
+    def _spin_torque(self, t: float) -> float:
+        """Yaw disturbance of the active ``spin`` faults: a torque servo on the plant's yaw
+        rate, τ = I_yaw (rate − ψ̇) / SPIN_SERVO_S, bounded by ``SPIN_MAX_TORQUE_NM``."""
+        tau = 0.0
+        truth = self._yaw_truth
+        for f in self._spins:
+            if f.active(t):
+                self.plant.imu_truth(truth)
+                i_yaw = self.plant.spec.i_yaw_kgm2
+                tau += i_yaw * (f.args["rate"] - truth.yaw_rate_radps) / _faults.SPIN_SERVO_S
+        lim = _faults.SPIN_MAX_TORQUE_NM
+        return lim if tau > lim else (-lim if tau < -lim else tau)
 
     def _advance_to_mono(self, mono: float) -> None:
         """Real time: integrate whole sub-steps up to the wall-clock time (after 1st SYNC)."""
@@ -540,7 +576,7 @@ class SimulatedRobot:
             self._active[n] = []
         bus_faults = []
         for i, f in enumerate(self.faults):
-            if f.kind == "push":
+            if f.kind == "push" or f.kind == "spin":  # physical: applied per sub-step
                 continue
             if f.kind == "drive_fault":
                 if t >= f.at_s and i not in self._fault_state:

@@ -40,6 +40,20 @@ converge to this model as ε → 0 (the Filippov limit of the discontinuous fric
 At rest with |τ| < D_c nothing moves and the friction torque exactly balances τ — no
 high-frequency sign flipping.
 
+Yaw (docs/DESIGN.md §8.1): the body also turns about the vertical, ψ, ψ̇ with inertia
+``model.i_body_yaw_kgm2``, driven by the yaw disturbance ``set_body_torque(2, ·)`` and an
+optional yaw drive ``set_current(2, ·)`` (k_t · i, the same lag as the ball drives). The
+ball's own yaw is held by the floor's torsional grip (no-spin contact): the yaw drive's
+reaction goes through the ball into the floor, and the body–ball joint is otherwise free in
+yaw — this plant assumes the grip always suffices (the MuJoCo plant models its limit). The
+two planes live in the **body frame**: θ per body axis is what the encoders measure; φ,
+φ̇ and θ̇ are the body-axis components of world-fixed vectors (the lean, the lean rate and
+the rolling rate), so when the body turns by Δψ in a sub-step they are rotated by −Δψ
+(gyroscopic terms are neglected, §8). The world position integrates the body-frame ball
+displacement rotated by ψ: ``p = r (Θ_w + R(ψ) φ)``, Θ_w += R(ψ) Δθ per sub-step, kept as
+θ plus a correction that is exactly 0 while ψ ≡ 0 (so without yaw every number is the
+planar model's, bit for bit).
+
 Falling: once |φ| of either plane reaches ``cfg.sim.fall_tilt_deg`` the robot has fallen:
 ``Plant.fallen`` is set, the velocities are zeroed and the state no longer integrates
 (the robot lies where it fell); time keeps running.
@@ -68,7 +82,15 @@ if TYPE_CHECKING:
 _CROSSING_ITERATIONS = 4  # regula-falsi steps locating a zero of θ̇ inside a sub-step
 _CROSSING_TOL_RADPS = 1e-9  # |θ̇| below this counts as the crossing (then set to 0)
 
-__all__ = ["ImuModel", "ImuSample", "Plane", "Plant", "PlantSpec", "encoder_counts"]
+__all__ = [
+    "ImuModel",
+    "ImuSample",
+    "Plane",
+    "Plant",
+    "PlantSpec",
+    "encoder_counts",
+    "wrap_angle",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,6 +104,7 @@ class PlantSpec:
     current_lag_s: float = 0.0
     stick_band_radps: float = 1e-3
     fall_tilt_rad: float = math.radians(30.0)
+    i_yaw_kgm2: float = 2.0  # body inertia about the vertical (model.i_body_yaw_kgm2, scaled)
 
     @classmethod
     def from_config(cls, cfg: HwConfig) -> PlantSpec:
@@ -100,6 +123,7 @@ class PlantSpec:
             current_lag_s=cfg.drive.current_lag_s,
             stick_band_radps=sim.coulomb_smoothing_radps,
             fall_tilt_rad=math.radians(sim.fall_tilt_deg),
+            i_yaw_kgm2=model.i_body_yaw_kgm2,
         )
 
 
@@ -137,12 +161,26 @@ class Plane:
 class Plant:
     """Both planes, integrated in fixed sub-steps. Index 0 = x (pitch), 1 = y (roll)."""
 
-    def __init__(self, spec: PlantSpec, initial_tilt_rad: Sequence[float] = (0.0, 0.0)) -> None:
+    def __init__(
+        self,
+        spec: PlantSpec,
+        initial_tilt_rad: Sequence[float] = (0.0, 0.0),
+        initial_yaw_rad: float = 0.0,
+    ) -> None:
         if len(initial_tilt_rad) != 2:
             raise ValueError("initial_tilt_rad needs (x, y)")
         self.spec = spec
         p = spec.model
         self.planes = (Plane(float(initial_tilt_rad[0])), Plane(float(initial_tilt_rad[1])))
+        # Yaw (module docstring): ψ, ψ̇, the yaw drive's current and the disturbance torque.
+        self.yaw = float(initial_yaw_rad)
+        self.dyaw = 0.0
+        self.yaw_current_a = 0.0
+        self.yaw_current_target_a = 0.0
+        self.tau_yaw_nm = 0.0  # external torque on the body about the vertical
+        self._inv_iyaw = 1.0 / spec.i_yaw_kgm2
+        # Θ_w − θ per axis: the world-frame ball angle's correction (0.0 while ψ ≡ 0)
+        self._cw_x = self._cw_y = 0.0
         self.steps = 0  # sub-steps integrated (t = steps · h, no float drift)
         self.fallen = False
         self.fall_time_s: float | None = None
@@ -166,7 +204,7 @@ class Plant:
     def from_config(cls, cfg: HwConfig) -> Plant:
         """A plant per the config, starting at ``sim.initial_tilt_deg``."""
         tilt = [math.radians(v) for v in cfg.sim.initial_tilt_deg]
-        return cls(PlantSpec.from_config(cfg), tilt)
+        return cls(PlantSpec.from_config(cfg), tilt, math.radians(cfg.sim.initial_yaw_deg))
 
     # --- inputs ---------------------------------------------------------------------
 
@@ -185,13 +223,18 @@ class Plant:
         imax = self._imax
         if current_a != current_a:  # NaN: a drive never applies it
             current_a = 0.0
-        self.planes[axis].current_target_a = (
-            imax if current_a > imax else (-imax if current_a < -imax else current_a)
-        )
+        i = imax if current_a > imax else (-imax if current_a < -imax else current_a)
+        if axis == 2:
+            self.yaw_current_target_a = i
+        else:
+            self.planes[axis].current_target_a = i
 
     def set_body_torque(self, axis: int, tau_nm: float) -> None:
-        """External torque on the body [N·m] (a push), held until changed."""
-        self.planes[axis].tau_body_nm = tau_nm
+        """External torque on the body [N·m] (a push; axis 2: about the vertical), held."""
+        if axis == 2:
+            self.tau_yaw_nm = tau_nm
+        else:
+            self.planes[axis].tau_body_nm = tau_nm
 
     # --- integration ----------------------------------------------------------------
 
@@ -208,8 +251,20 @@ class Plant:
             return
         h = self._h
         px, py = self.planes
+        yawing = (
+            self.dyaw != 0.0
+            or self.tau_yaw_nm != 0.0
+            or self.yaw_current_target_a != 0.0
+            or self.yaw_current_a != 0.0
+        )
+        if yawing or self.yaw != 0.0:
+            th_x0, th_y0 = px.theta, py.theta
         self._step_plane(px, h, self._e_half, self._e_full)
         self._step_plane(py, h, self._e_half, self._e_full)
+        if yawing:
+            self._step_yaw(h, px, py, th_x0, th_y0)
+        elif self.yaw != 0.0:  # turned but still: Θ_w += (R(ψ) − I) Δθ
+            self._world_ball(self.yaw, px.theta - th_x0, py.theta - th_y0)
         self.steps += 1
         fall = self._fall
         if px.phi >= fall or px.phi <= -fall or py.phi >= fall or py.phi <= -fall:
@@ -221,6 +276,40 @@ class Plant:
         for pl in self.planes:
             pl.dtheta = pl.dphi = 0.0
             pl.current_a = 0.0
+        self.dyaw = 0.0
+        self.yaw_current_a = 0.0
+
+    def _step_yaw(self, h: float, px: Plane, py: Plane, th_x0: float, th_y0: float) -> None:
+        """ψ over one sub-step (torque constant at its mid-step value: exact for the lag's
+        mean to O(h²)), the world ball angle, then the body-frame vectors rotated by −Δψ."""
+        i0 = self.yaw_current_a
+        it = self.yaw_current_target_a
+        if self._lag > 0.0:
+            di = i0 - it
+            i_half = it + di * self._e_half
+            self.yaw_current_a = it + di * self._e_full
+        else:
+            i_half = self.yaw_current_a = it
+        ddyaw = (self.tau_yaw_nm + self._kt * i_half) * self._inv_iyaw
+        psi0 = self.yaw
+        dpsi = h * (self.dyaw + 0.5 * h * ddyaw)
+        self.yaw = psi0 + dpsi
+        self.dyaw += h * ddyaw
+        self._world_ball(psi0 + 0.5 * dpsi, px.theta - th_x0, py.theta - th_y0)
+        if dpsi != 0.0:
+            c = math.cos(dpsi)
+            s = math.sin(dpsi)
+            # A world-fixed vector's body components turn by −Δψ: (x, y) → (c x + s y, −s x + c y)
+            px.phi, py.phi = c * px.phi + s * py.phi, c * py.phi - s * px.phi
+            px.dphi, py.dphi = c * px.dphi + s * py.dphi, c * py.dphi - s * px.dphi
+            px.dtheta, py.dtheta = c * px.dtheta + s * py.dtheta, c * py.dtheta - s * px.dtheta
+
+    def _world_ball(self, psi: float, d_x: float, d_y: float) -> None:
+        """Θ_w − θ += (R(ψ) − I) Δθ: the body-frame ball rotation Δθ turned into the world."""
+        c = math.cos(psi)
+        s = math.sin(psi)
+        self._cw_x += (c - 1.0) * d_x - s * d_y
+        self._cw_y += s * d_x + (c - 1.0) * d_y
 
     def _hold_torque(self, pl: Plane, tau: float) -> float:
         """Friction torque that keeps θ̈ = 0 (first row of Eq. 1 with θ̈ = 0)."""
@@ -521,20 +610,36 @@ class Plant:
         return self.planes[axis].dtheta
 
     def imu_truth(self, out: ImuSample) -> None:
-        """True pitch = φ_x, roll = φ_y and their rates; the planar model has no yaw."""
+        """True pitch = φ_x, roll = φ_y, body rates φ̇ (gyro, §8), yaw ψ in [−π, π) and ψ̇."""
         px, py = self.planes
         out.pitch_rad = px.phi
         out.roll_rad = py.phi
         out.pitch_rate_radps = px.dphi
         out.roll_rate_radps = py.dphi
-        out.yaw_rad = 0.0
-        out.yaw_rate_radps = 0.0
+        out.yaw_rad = wrap_angle(self.yaw)
+        out.yaw_rate_radps = self.dyaw
+
+    def yaw_rad(self) -> float:
+        """Body yaw ψ [rad], unwrapped (it counts whole turns)."""
+        return self.yaw
 
     def world_position_m(self) -> tuple[float, float]:
-        """Ball position x = r (θ + φ) per plane [m] (body axes = world axes without yaw)."""
+        """Ball position on the floor, world frame [m]: r (Θ_w + R(ψ) φ) (module docstring);
+        without yaw r (θ + φ) per plane."""
         r = self.spec.model.r_ball_m
         px, py = self.planes
-        return px.position_m(r), py.position_m(r)
+        if self.yaw == 0.0:
+            return r * (px.theta + self._cw_x + px.phi), r * (py.theta + self._cw_y + py.phi)
+        c = math.cos(self.yaw)
+        s = math.sin(self.yaw)
+        ax = c * px.phi - s * py.phi
+        ay = s * px.phi + c * py.phi
+        return r * (px.theta + self._cw_x + ax), r * (py.theta + self._cw_y + ay)
+
+
+def wrap_angle(a_rad: float) -> float:
+    """``a_rad`` wrapped into [−π, π) [rad]."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def encoder_counts(theta_rad: float, counts_per_rev: int) -> int:
@@ -581,6 +686,9 @@ class ImuModel:
         bias_rad: float = 0.0,
         latency_cycles: int = 0,
         block: int = 1024,
+        yaw_rng: np.random.Generator | None = None,
+        yaw_noise_rad: float = 0.0,
+        yaw_rate_noise_radps: float = 0.0,
     ) -> None:
         self._rng = rng
         self._noise = noise_rad
@@ -589,14 +697,23 @@ class ImuModel:
         self._block = block
         self._z: list[float] = []
         self._zi = 0
+        # Yaw noise draws from its own stream, so the pitch/roll sequence stays the same.
+        self._yaw_rng = yaw_rng if yaw_rng is not None else np.random.default_rng(0)
+        self._yaw_noise = yaw_noise_rad
+        self._yaw_rate_noise = yaw_rate_noise_radps
+        self._zy: list[float] = []
+        self._zyi = 0
         n = latency_cycles + 1
         self._ring = [ImuSample() for _ in range(n)]
         self._head = 0  # next slot to write
         self._filled = 0
 
     @classmethod
-    def from_config(cls, cfg: HwConfig, rng: np.random.Generator) -> ImuModel:
-        """IMU noise and bias [rad, rad/s], latency [cycles] from ``sim:``, drawing on ``rng``."""
+    def from_config(
+        cls, cfg: HwConfig, rng: np.random.Generator, yaw_rng: np.random.Generator | None = None
+    ) -> ImuModel:
+        """IMU noise and bias [rad, rad/s], latency [cycles] from ``sim:``, drawing on ``rng``
+        (yaw noise on ``yaw_rng``)."""
         sim = cfg.sim
         return cls(
             rng,
@@ -604,7 +721,18 @@ class ImuModel:
             rate_noise_radps=math.radians(sim.imu_rate_noise_dps),
             bias_rad=math.radians(sim.imu_bias_deg),
             latency_cycles=sim.imu_latency_cycles,
+            yaw_rng=yaw_rng,
+            yaw_noise_rad=math.radians(sim.imu_yaw_noise_deg),
+            yaw_rate_noise_radps=math.radians(sim.imu_yaw_rate_noise_dps),
         )
+
+    def _normal_yaw(self) -> float:
+        if self._zyi >= len(self._zy):
+            self._zy = self._yaw_rng.standard_normal(self._block).tolist()
+            self._zyi = 0
+        z = self._zy[self._zyi]
+        self._zyi += 1
+        return z
 
     def _normal(self) -> float:
         if self._zi >= len(self._z):
@@ -624,6 +752,11 @@ class ImuModel:
         slot.roll_rad = slot.roll_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
         slot.pitch_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
         slot.roll_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
+        ny, nyr = self._yaw_noise, self._yaw_rate_noise
+        if ny > 0.0:
+            slot.yaw_rad = wrap_angle(slot.yaw_rad + ny * self._normal_yaw())
+        if nyr > 0.0:
+            slot.yaw_rate_radps += nyr * self._normal_yaw()
         size = len(self._ring)
         self._head = (self._head + 1) % size
         if self._filled < size:

@@ -174,6 +174,7 @@ def test_every_kind_is_documented_and_tested():
         "spoof",
         "flood",
         "push",
+        "spin",
     }
     assert set(FAULT_KINDS) == tested
 
@@ -364,6 +365,29 @@ def test_push_tilts_the_body(simulate):
     c = math.cos(px.phi)
     p_phi = (p.alpha + p.beta * c) * px.dtheta + (p.alpha + p.gamma + 2 * p.beta * c) * px.dphi
     assert p_phi == pytest.approx(4.0, rel=0.05)
+
+
+def test_spin_turns_the_body_at_the_rate(simulate):
+    """spin@0.1:rate=1,duration=0.5: the yaw rate reaches ≈ 1 rad/s, the wire's YawRate says
+    so, and after the window the torque is released (the frictionless joint coasts)."""
+    n = 301  # up to t = 0.6 s
+    ctl, spun, _ = simulate(["spin@0.1:rate=1,duration=0.5"], n)
+    _, calm, _ = simulate([], n)
+    assert calm.plant.yaw == 0.0 and calm.plant.dyaw == 0.0
+    assert spun.plant.dyaw == pytest.approx(1.0, abs=0.01)  # 5 servo time constants in
+    assert spun.plant.tau_yaw_nm != 0.0 or spun.plant.t_s >= 0.6
+    rates = [ctl.decode(f)[5] for f in ctl.named("IMU_RATES")]
+    assert set(rates[:51]) == {0.0}  # starts at T = 0.1 s
+    assert rates[-1] == pytest.approx(57.3, abs=0.7)  # °/s
+    yaws = [ctl.decode(f)[5] for f in ctl.named("IMU_ANGLES")]
+    assert 0.0 < yaws[-1] < 30.0  # ≈ 0.45 rad turned, degrees on the wire
+
+
+def test_spin_is_bounded(hw: HwConfig):
+    with pytest.raises(UsageError, match="spin rate"):
+        parse_fault("spin@1:rate=11", hw)
+    f = parse_fault("spin@2:rate=-1,duration=8", hw)
+    assert (f.at_s, f.until_s, f.args["rate"], f.nodes) == (2.0, 10.0, -1.0, frozenset())
 
 
 def test_faults_do_not_change_the_noise_stream(simulate, hw: HwConfig):

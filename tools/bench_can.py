@@ -129,15 +129,16 @@ def bench_codec_variants(args: argparse.Namespace) -> None:  # protocol-fact-ok:
     """
     codec = Codec.from_config(args.cfg)
     mc = codec[codec.schedule.answers[0]]
-    data = mc.encode(5, 2, 1.234, -2.5, 1)
+    data = mc.encode(5, 2, 1.234, -2.5, 45.0, 1)
     T, TX, start = crc_mod.TABLE, crc_mod.TABLE_XOROUT, mc.crc_start
     s_q = struct.Struct("<Q")  # one 64-bit word over the zero-padded frame
     pad = b"\0" * (8 - mc.dlc)
     from_bytes = int.from_bytes
+    yaw_scale = mc.signals[2].scale
 
     # hand-written equivalents, inlined like the generated code (no helper calls)
     def dec_int(d: bytes) -> tuple:
-        if len(d) != 7:
+        if len(d) != 8:
             raise ValueError
         v = from_bytes(d, "little")
         c = T[start ^ d[1]]
@@ -145,18 +146,20 @@ def bench_codec_variants(args: argparse.Namespace) -> None:  # protocol-fact-ok:
         c = T[c ^ d[3]]
         c = T[c ^ d[4]]
         c = T[c ^ d[5]]
-        c = TX[c ^ d[6]]
+        c = T[c ^ d[6]]
+        c = TX[c ^ d[7]]
         return (
             c == (v & 255),
             (v >> 8) & 15,
             (v >> 12) & 15,
             ((((v >> 16) & 65535) ^ 32768) - 32768) * 0.001,
             ((((v >> 32) & 65535) ^ 32768) - 32768) * 0.001,
-            (v >> 48) & 255,
+            ((((v >> 48) & 32767) ^ 16384) - 16384) * yaw_scale,
+            (v >> 63) & 1,
         )
 
     def dec_q(d: bytes) -> tuple:
-        if len(d) != 7:
+        if len(d) != 8:
             raise ValueError
         (v,) = s_q.unpack(d + pad)
         c = T[start ^ d[1]]
@@ -164,14 +167,16 @@ def bench_codec_variants(args: argparse.Namespace) -> None:  # protocol-fact-ok:
         c = T[c ^ d[3]]
         c = T[c ^ d[4]]
         c = T[c ^ d[5]]
-        c = TX[c ^ d[6]]
+        c = T[c ^ d[6]]
+        c = TX[c ^ d[7]]
         return (
             c == (v & 255),
             (v >> 8) & 15,
             (v >> 12) & 15,
             ((((v >> 16) & 65535) ^ 32768) - 32768) * 0.001,
             ((((v >> 32) & 65535) ^ 32768) - 32768) * 0.001,
-            (v >> 48) & 255,
+            ((((v >> 48) & 32767) ^ 16384) - 16384) * yaw_scale,
+            (v >> 63) & 1,
         )
 
     assert dec_int(data) == dec_q(data) == mc.decode(data)

@@ -637,7 +637,9 @@ def build_summary(
     return summary
 
 
-def sim_truth_tracking(robot: Any, a: dict[str, np.ndarray], tracking: np.ndarray) -> dict[str, Any]:
+def sim_truth_tracking(
+    robot: Any, a: dict[str, np.ndarray], tracking: np.ndarray
+) -> dict[str, Any]:
     """The plan judged by the plant (docs/DESIGN.md §8.4): its world position at each SYNC,
     relative to where it stood at the controller's origin cycle (the first with every answer
     fresh), against the cycle's ``pos_ref`` — max over TRACK/HOLD, and at the last HOLD cycle."""

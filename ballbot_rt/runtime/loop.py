@@ -368,7 +368,10 @@ class ControlLoop:
                     # world error R(−ψ)(θ_ref − Θ_w) in body axes. With ψ = 0 every term is
                     # the reference itself, exactly.
                     cx = update_x(
-                        f.phi_x, f.dphi_x, th_x, f.dtheta_x,
+                        f.phi_x,
+                        f.dphi_x,
+                        th_x,
+                        f.dtheta_x,
                         c_psi * ref.phi_x + s_psi * ref.phi_y,
                         c_psi * ref.dphi_x + s_psi * ref.dphi_y,
                         (c_psi * ref.th_x + s_psi * ref.th_y)

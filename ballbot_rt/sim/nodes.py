@@ -420,9 +420,7 @@ class SimulatedRobot:
             pitch, roll, yaw, dpitch, droll, dyaw = self._frozen_values(
                 "imu", (pitch, roll, yaw, dpitch, droll, dyaw)
             )
-            self._emit_faulty(
-                "imu", self._m_angles, counter, (pitch, roll, yaw, IMU_STATUS_VALID)
-            )
+            self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, yaw, IMU_STATUS_VALID))
             self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll, dyaw))
         else:
             self._send(

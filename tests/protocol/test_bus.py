@@ -32,11 +32,11 @@ def test_two_virtual_handles_exchange_a_frame(hw: HwConfig, codec: Codec, virtua
         open_bus(hw.can, interface="virtual", channel=virtual_channel) as b,
     ):
         mc = codec["IMU_ANGLES"]
-        a.send(mc.message(mc.encode(4, hw.can.nodes["imu"], 1.25, -0.5, 1)))
+        a.send(mc.message(mc.encode(4, hw.can.nodes["imu"], 1.25, -0.5, 45.0, 1)))
         msg = b.recv(timeout=RECV_TIMEOUT_S)
         assert msg is not None
         assert msg.arbitration_id == mc.frame_id and not msg.is_extended_id
-        assert codec.by_id[msg.arbitration_id].decode(msg.data) == (True, 4, 2, 1.25, -0.5, 1)
+        assert codec.by_id[msg.arbitration_id].decode(msg.data) == (True, 4, 2, 1.25, -0.5, 45.0, 1)
         assert drain(a) == []  # receive_own_messages is off in hw_config
 
 

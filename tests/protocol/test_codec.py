@@ -260,16 +260,18 @@ def test_nan_raises_protocol_error_naming_the_signal(codec: Codec, name: str, si
 @pytest.mark.parametrize("bad", [None, "1.0", [1.0], object()])
 def test_non_number_raises_protocol_error(codec: Codec, bad: Any) -> None:
     with pytest.raises(ProtocolError, match=r"IMU_RATES\.RollRate: expected a number"):
-        codec["IMU_RATES"].encode(0, 2, 1.0, bad)
+        codec["IMU_RATES"].encode(0, 2, 1.0, bad, 0.0)
     with pytest.raises(ProtocolError, match=r"SYNC\.counter: expected a number"):
         codec["SYNC"].encode(bad, 1)
 
 
 def test_keyword_arguments_and_signal_order(codec: Codec) -> None:
     mc = codec["IMU_ANGLES"]
-    assert mc.signal_names == ("Pitch", "Roll", "ImuStatus")
-    assert mc.encode(1, 2, Pitch=1.5, Roll=-2.25, ImuStatus=1) == mc.encode(1, 2, 1.5, -2.25, 1)
-    assert mc.decode(mc.encode(1, 2, 1.5, -2.25, 1)) == (True, 1, 2, 1.5, -2.25, 1)
+    assert mc.signal_names == ("Pitch", "Roll", "Yaw", "ImuStatus")
+    assert mc.encode(1, 2, Pitch=1.5, Roll=-2.25, Yaw=30.0, ImuStatus=1) == mc.encode(
+        1, 2, 1.5, -2.25, 30.0, 1
+    )
+    assert mc.decode(mc.encode(1, 2, 1.5, -2.25, 45.0, 1)) == (True, 1, 2, 1.5, -2.25, 45.0, 1)
 
 
 # -- helpers for fault injection and tools ----------------------------------------------------
@@ -339,9 +341,9 @@ def test_ids_override(db, e2e_ref) -> None:
     assert codec["DRIVE_X_CMD"].frame_id == 0x101  # untouched: DBC default
     assert codec.database.get_message_by_frame_id(0x090).name == "SYNC"
     # the wire format does not depend on the id
-    frame = codec["IMU_ANGLES"].encode(2, 2, 0.5, 0.25, 1)
+    frame = codec["IMU_ANGLES"].encode(2, 2, 0.5, 0.25, 0.0, 1)
     assert frame == cantools_frame(
-        db, e2e_ref, "IMU_ANGLES", 2, 2, {"Pitch": 0.5, "Roll": 0.25, "ImuStatus": 1}
+        db, e2e_ref, "IMU_ANGLES", 2, 2, {"Pitch": 0.5, "Roll": 0.25, "Yaw": 0.0, "ImuStatus": 1}
     )
 
 
@@ -402,14 +404,14 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
             r"SYNC: header signal Counter must be",
         ),
         (
-            " SG_ ImuStatus : 48|8@1+",
-            " SG_ ImuStatus : 40|8@1+",
+            " SG_ ImuStatus : 63|1@1+",
+            " SG_ ImuStatus : 40|1@1+",
             r"cannot load DBC",  # overlaps Roll: cantools' strict mode refuses it
         ),
         (
-            " SG_ ImuStatus : 48|8@1+",
-            " SG_ ImuStatus : 52|8@1+",
-            r"cannot load DBC",  # beyond the 7-byte DLC
+            " SG_ ImuStatus : 63|1@1+",
+            " SG_ ImuStatus : 64|1@1+",
+            r"cannot load DBC",  # beyond the 8-byte DLC
         ),
         ("BO_ 128 SYNC: 2 CONTROLLER", "BO_ 2147483776 SYNC: 2 CONTROLLER", r"extended"),
         ("VERSION", "THIS IS NOT A DBC", r"cannot load DBC"),

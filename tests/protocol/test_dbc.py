@@ -19,16 +19,21 @@ SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
     "ESTOP": (3, {"Reason": (16, 8, False, 1, "")}),
     "SYNC": (2, {}),
     "IMU_ANGLES": (
-        7,
+        8,
         {
             "Pitch": (16, 16, True, 0.001, "deg"),
             "Roll": (32, 16, True, 0.001, "deg"),
-            "ImuStatus": (48, 8, False, 1, ""),
+            "Yaw": (48, 15, True, 180 / 2**14, "deg"),  # a 15-bit binary angle
+            "ImuStatus": (63, 1, False, 1, ""),
         },
     ),
     "IMU_RATES": (
-        6,
-        {"PitchRate": (16, 16, True, 0.01, "deg/s"), "RollRate": (32, 16, True, 0.01, "deg/s")},
+        8,
+        {
+            "PitchRate": (16, 16, True, 0.01, "deg/s"),
+            "RollRate": (32, 16, True, 0.01, "deg/s"),
+            "YawRate": (48, 16, True, 0.01, "deg/s"),
+        },
     ),
 }
 for _axis in "XY":
@@ -164,8 +169,10 @@ def test_resolution_fine_enough_for_control(db) -> None:
     rates = db.get_message_by_name("IMU_RATES")
     for s in ("Pitch", "Roll"):
         assert angles.get_signal_by_name(s).scale <= 0.001
-    for s in ("PitchRate", "RollRate"):
+    for s in ("PitchRate", "RollRate", "YawRate"):
         assert rates.get_signal_by_name(s).scale <= 0.01
+    # docs/DESIGN.md §8.3: yaw ≤ 0.011° (0.2 mrad: 0.3 mm of heading error over 1.4 m)
+    assert angles.get_signal_by_name("Yaw").scale <= 0.011
     assert db.get_message_by_name("DRIVE_X_CMD").get_signal_by_name("Current").scale <= 0.001
 
 
@@ -178,12 +185,37 @@ def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
         assert sig("IMU_ANGLES", s).maximum > max(hw.sim.fall_tilt_deg, hw.safety.tilt_limit_deg)
     for s in ("PitchRate", "RollRate"):
         assert sig("IMU_RATES", s).maximum > 3 * hw.safety.tilt_rate_limit_dps
+    # yaw covers the whole turn (it wraps at ±180°); the yaw-rate check fits inside the wire
+    yaw = sig("IMU_ANGLES", "Yaw")
+    assert yaw.minimum == -180.0 and yaw.maximum == pytest.approx(180.0, abs=0.011)
+    assert sig("IMU_RATES", "YawRate").maximum > hw.safety.sensor_max_yaw_rate_dps
     assert sig("DRIVE_X_CMD", "Current").maximum >= hw.limits.max_current_a
     ball_rate_radps = hw.limits.max_speed_mps / hw.model.r_ball_m
     assert sig("DRIVE_X_STATUS", "Velocity").maximum > 2 * ball_rate_radps
     pos = sig("DRIVE_X_STATUS", "Position")
     revs = pos.maximum / hw.drive.encoder_counts_per_rev
     assert revs * 2 * math.pi * hw.model.r_ball_m > 100.0  # > 100 m of travel before saturation
+
+
+def test_yaw_frames_round_trip_through_cantools(db, codec) -> None:
+    """The re-packed IMU frames (docs/DESIGN.md §8.3): the codec and cantools agree on yaw
+    and yaw rate, the binary angle wraps at ±180°, and ImuStatus still says valid."""
+    angles, rates = codec["IMU_ANGLES"], codec["IMU_RATES"]
+    for yaw_deg in (0.0, 45.0, -45.0, 179.98, -180.0, 90.0 + 1e-3):
+        data = angles.encode(5, 2, 1.25, -0.5, yaw_deg, 1)
+        got = db.decode_message("IMU_ANGLES", data)
+        assert got["Yaw"] == pytest.approx(yaw_deg, abs=0.0055)  # half a step of 0.011°
+        assert (got["Pitch"], got["Roll"], got["ImuStatus"]) == (1.25, -0.5, 1)
+        assert angles.decode(data)[5] == got["Yaw"]
+        assert bytes(db.encode_message("IMU_ANGLES", got)) == data
+    for rate_dps in (0.0, 57.3, -57.3, 327.67, -327.68):
+        data = rates.encode(5, 2, 1.0, -2.0, rate_dps)
+        got = db.decode_message("IMU_RATES", data)
+        assert got["YawRate"] == pytest.approx(rate_dps, abs=0.005)
+        assert rates.decode(data)[5] == got["YawRate"]
+    # each rate signal's semantics is stated in the DBC (body gyro rates, §8)
+    for name in ("PitchRate", "RollRate", "YawRate"):
+        assert "gyro" in db.get_message_by_name("IMU_RATES").get_signal_by_name(name).comment
 
 
 def test_value_tables_match_constants(db) -> None:
@@ -242,8 +274,8 @@ def test_bus_load_under_budget(hw: HwConfig) -> None:
         codec, hw.control.rate_hz, hw.can.bitrate, len(hw.can.nodes), hw.can.heartbeat_period_s
     )
     load = bl["load_percent_worst"] / 100
-    # per cycle: SYNC 2, IMU 7+6, status 8+8, commands 5+5 bytes; heartbeats 4×3 bytes at 10 Hz
-    per_cycle = sum(frame_bits(n) for n in (2, 7, 6, 8, 8, 5, 5))
+    # per cycle: SYNC 2, IMU 8+8, status 8+8, commands 5+5 bytes; heartbeats 4×3 bytes at 10 Hz
+    per_cycle = sum(frame_bits(n) for n in (2, 8, 8, 8, 8, 5, 5))
     per_hb = 4 * frame_bits(3)
     expected = (
         per_cycle * hw.control.rate_hz + per_hb / hw.can.heartbeat_period_s

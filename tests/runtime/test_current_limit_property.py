@@ -60,8 +60,8 @@ class ScriptedRobot:
                 p, r, pr, rr, cx, cy, vx, vy = self.rows[min(self.i, len(self.rows) - 1)]
                 self.i += 1
                 for name, node, vals in (
-                    ("IMU_ANGLES", "imu", (p, r, 1)),
-                    ("IMU_RATES", "imu", (pr, rr)),
+                    ("IMU_ANGLES", "imu", (p, r, 0.0, 1)),
+                    ("IMU_RATES", "imu", (pr, rr, 0.0)),
                     ("DRIVE_X_STATUS", "drive_x", (cx, vx, 1, 0, 0, 0, 0, 0, 0)),
                     ("DRIVE_Y_STATUS", "drive_y", (cy, vy, 1, 0, 0, 0, 0, 0, 0)),
                 ):

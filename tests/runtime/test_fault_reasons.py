@@ -52,7 +52,9 @@ def _send(robot: Any, name: str, counter: int, sender: int, *values: Any) -> Non
 
 def _wrong_sender(mp: pytest.MonkeyPatch, hw: HwConfig) -> dict[str, Any]:
     angles = Codec.from_config(hw).schedule.answers[0]
-    _inject_after(mp, lambda r: _send(r, angles, max(r.sync_counter, 0), ROGUE_SENDER, 0.0, 0.0, 1))
+    _inject_after(
+        mp, lambda r: _send(r, angles, max(r.sync_counter, 0), ROGUE_SENDER, 0.0, 0.0, 0.0, 1)
+    )
     return {}
 
 

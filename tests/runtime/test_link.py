@@ -42,8 +42,8 @@ def send(other: can.BusABC, codec: Codec, name: str, counter: int, sender: int, 
 
 def answer_cycle(other: can.BusABC, codec: Codec, hw: HwConfig, counter: int, **over) -> None:
     n = hw.can.nodes
-    send(other, codec, "IMU_ANGLES", counter, over.get("imu", n["imu"]), 1.5, -0.25, 1)
-    send(other, codec, "IMU_RATES", counter, n["imu"], 10.0, -2.5)
+    send(other, codec, "IMU_ANGLES", counter, over.get("imu", n["imu"]), 1.5, -0.25, -90.0, 1)
+    send(other, codec, "IMU_RATES", counter, n["imu"], 10.0, -2.5, 57.3)
     send(other, codec, "DRIVE_X_STATUS", counter, n["drive_x"], 4096, 0.5, 1, 0, 0, 0, 0, 0, 0)
     send(other, codec, "DRIVE_Y_STATUS", counter, n["drive_y"], -8192, -1.25, 1, 0, 0, 0, 0, 0, 0)
 
@@ -64,6 +64,7 @@ def test_fresh_frames_decoded_to_si_units(pair, codec: Codec, hw: HwConfig) -> N
     assert f.phi_y == pytest.approx(math.radians(-0.25))
     assert f.dphi_x == pytest.approx(math.radians(10.0))
     assert f.dphi_y == pytest.approx(math.radians(-2.5))
+    assert f.yaw == pytest.approx(math.radians(-90.0)) and f.dyaw == pytest.approx(1.0, abs=1e-4)
     cpr = hw.drive.encoder_counts_per_rev
     assert f.theta_x == pytest.approx(2 * math.pi * 4096 / cpr)
     assert f.theta_y == pytest.approx(-2 * math.pi * 8192 / cpr)
@@ -79,7 +80,7 @@ def test_late_corrupt_wrong_sender_and_foreign_frames(pair, codec: Codec, hw: Hw
     link.drain()
     # cycle 1: the IMU answers with last cycle's counter (late), a drive frame is corrupt
     link.begin_cycle(1, 0.002)
-    send(other, codec, "IMU_ANGLES", 0, n["imu"], 1.5, -0.25, 1)
+    send(other, codec, "IMU_ANGLES", 0, n["imu"], 1.5, -0.25, 0.0, 1)
     mc = codec["DRIVE_X_STATUS"]
     data = mc.encode(1, n["drive_x"], 0, 0.0, 1, 0, 0, 0, 0, 0, 0)
     other.send(mc.message(bytes((data[0] ^ 0x5A,)) + data[1:]))
@@ -90,7 +91,7 @@ def test_late_corrupt_wrong_sender_and_foreign_frames(pair, codec: Codec, hw: Hw
     assert f.frames_missing == 4
     # cycle 2: IMU frame from the wrong node id, and a command frame on the bus from node 9
     link.begin_cycle(2, 0.004)
-    send(other, codec, "IMU_ANGLES", 2, n["drive_y"], 0.0, 0.0, 1)
+    send(other, codec, "IMU_ANGLES", 2, n["drive_y"], 0.0, 0.0, 0.0, 1)
     send(other, codec, "DRIVE_X_CMD", 2, 9, 5.0, 1)
     link.drain()
     assert link.frames.wrong_sender_id == codec["IMU_ANGLES"].frame_id
@@ -99,7 +100,7 @@ def test_late_corrupt_wrong_sender_and_foreign_frames(pair, codec: Codec, hw: Hw
     assert link.frames.foreign_sender == 9
     # cycle 3: a sensor frame claiming to come from the controller itself
     link.begin_cycle(3, 0.006)
-    send(other, codec, "IMU_RATES", 3, n["controller"], 0.0, 0.0)
+    send(other, codec, "IMU_RATES", 3, n["controller"], 0.0, 0.0, 0.0)
     link.drain()
     assert link.frames.foreign_id == codec["IMU_RATES"].frame_id
 
@@ -108,13 +109,13 @@ def test_frozen_counter_is_stale_even_when_it_matches_the_sync(pair, codec, hw) 
     link, other = pair
     imu = hw.can.nodes["imu"]
     link.begin_cycle(0, 0.0)
-    send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0)
+    send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0, 0.0)
     link.drain()
     assert link.frames.fresh[1]
     # the node keeps sending counter 0; 16 cycles later it matches SYNC again by chance
     for k in range(1, 17):
         link.begin_cycle(k, k * 0.002)
-        send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0)
+        send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0, 0.0)
         link.drain()
         assert not link.frames.fresh[1] and link.frames.stale[1], k
 
@@ -124,14 +125,14 @@ def test_stream_resynchronises_after_more_losses_than_max_delta(pair, codec, hw)
     imu = hw.can.nodes["imu"]
     gap = hw.can.max_delta_counter + 2
     link.begin_cycle(0, 0.0)
-    send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0)
+    send(other, codec, "IMU_RATES", 0, imu, 1.0, 1.0, 0.0)
     link.drain()
     for k in range(1, gap):  # frames of these cycles lost
         cycle(link, k)
         assert not link.frames.fresh[1]
     for k in range(gap, gap + 3):
         link.begin_cycle(k, k * 0.002)
-        send(other, codec, "IMU_RATES", k, imu, 1.0, 1.0)
+        send(other, codec, "IMU_RATES", k, imu, 1.0, 1.0, 0.0)
         link.drain()
         assert link.frames.fresh[1], k
 
@@ -156,7 +157,7 @@ def test_collect_returns_at_the_deadline_with_frames_missing(pair, codec, hw) ->
 
     link, other = pair
     link.begin_cycle(0, 0.0)
-    send(other, codec, "IMU_ANGLES", 0, hw.can.nodes["imu"], 0.0, 0.0, 1)
+    send(other, codec, "IMU_ANGLES", 0, hw.can.nodes["imu"], 0.0, 0.0, 0.0, 1)
     link.collect(time.monotonic_ns(), time.monotonic_ns)  # deadline already passed
     assert link.frames.fresh[0] and link.frames.frames_missing == 3
 
@@ -199,7 +200,7 @@ def test_frames_created_on_this_host_are_not_taken_for_our_own(
     link = ControllerLink(other, codec, hw, own_messages=own_messages)
     n = hw.can.nodes
     imu = codec["IMU_ANGLES"]
-    data = imu.encode(5, n["imu"], 1.5, -0.25, 1)
+    data = imu.encode(5, n["imu"], 1.5, -0.25, 0.0, 1)
     link.begin_cycle(5, 0.01)
     link.handle(
         can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False, is_rx=False)
@@ -226,7 +227,7 @@ def test_the_link_follows_the_configured_own_messages_by_default(
     _, other = pair
     assert hw.can.receive_own_messages is False
     imu = codec["IMU_RATES"]
-    msg = imu.message(imu.encode(0, hw.can.nodes["imu"], 1.0, 2.0))
+    msg = imu.message(imu.encode(0, hw.can.nodes["imu"], 1.0, 2.0, 0.0))
     msg.is_rx = False
     link = ControllerLink(other, codec, hw)
     link.begin_cycle(0, 0.0)

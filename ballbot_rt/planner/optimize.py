@@ -42,7 +42,7 @@ from ..config import HwConfig, Limits, config_to_dict
 from ..errors import PlanError
 from ..model import ModelParams, ball_acceleration_array
 from .ball import Quadrature, ball_on_grid, dot, terminal_state
-from .planfile import SCHEMA, Plan
+from .planfile import PLAN_FRAME, SCHEMA, Plan
 from .trajectory import K_SECH, Eq12, basis
 
 ProgressFn = Callable[[int, float, float], None]  # (iteration, objective, residual)
@@ -736,6 +736,7 @@ def build_plan(
             "speed_mps": pk.speed_mps,
         },
         "source_config": Path(cfg.source).name,
+        "frame": PLAN_FRAME,
     }
     return Plan(
         t=s.t,

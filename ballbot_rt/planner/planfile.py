@@ -56,6 +56,9 @@ from ..fileio import atomic_path, read_npy_header
 from ..model import PLANAR_FIELDS
 
 SCHEMA = "ballbot-plan/1"
+#: meta ``frame``: the one frame plans are in (docs/DESIGN.md §8.2); optional, so plans
+#: written before it was stated load unchanged (they were in this frame already).
+PLAN_FRAME = "world: x, y on the floor where the IMU's yaw is 0, origin where the robot stands"
 COLUMNS = ("phi", "dphi", "ddphi", "theta", "dtheta", "pos", "vel", "tau_ff")
 KEYS = ("t", *COLUMNS, "meta")
 TIME_TOL_S = 1e-9  # allowed deviation of t from i / rate_hz
@@ -313,6 +316,7 @@ META_SCHEMA: _Check = _obj(
         "peaks": _obj({"tilt_deg": _NONNEG, "current_a": _vec2(_NONNEG), "speed_mps": _NONNEG}),
         "vias": _list(_VIA),
         "source_config": _str(),
+        "frame": _str(equals=PLAN_FRAME),
     },
 )
 

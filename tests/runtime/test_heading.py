@@ -1,0 +1,84 @@
+"""Heading-aware control on a plant with yaw (docs/DESIGN.md §8.1–§8.4), judged by the plant.
+
+Lockstep runs of the committed 1 m diagonal with the body turned or spinning; the numbers
+come from ``summary.json`` ``sim_truth`` (the plant's world position), not from the
+controller's own estimate. ``plant`` is a fixture so that every plant backend the config
+offers runs the same checks (today the planar plant with yaw).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ballbot_rt.config import HwConfig
+from ballbot_rt.planner.planfile import Plan
+
+from .conftest import session, tweak
+
+pytestmark = pytest.mark.slow
+
+PLANTS = ("planar",)  # the integrator adds "mujoco" with its backend
+
+
+@pytest.fixture(params=PLANTS)
+def plant_cfg(request: pytest.FixtureRequest, hw: HwConfig) -> HwConfig:
+    """The robot's config on one plant backend."""
+    if request.param != "planar":  # pragma: no cover - needs the backend's sim.plant key
+        return tweak(hw, sim={"plant": request.param})
+    return hw
+
+
+def _truth(res) -> dict:
+    t = res.summary["sim_truth"]
+    assert res.summary["end"] == "completed" and not t["fallen"]
+    return t
+
+
+def test_body_turned_45_degrees_still_reaches_the_world_goal(
+    plant_cfg: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    """Issue 10: without heading awareness the robot ended ~1.08 m off; now ≤ 1 cm, ≤ 3 cm."""
+    cfg = tweak(plant_cfg, sim={"initial_yaw_deg": 45.0})
+    res = session(cfg, tmp_path, plan=plan_1m)
+    t = _truth(res)
+    assert t["final_position_error_m"] <= 0.01
+    assert t["max_tracking_error_m"] <= 0.03
+    assert math.hypot(t["position_m"][0] - 1.0, t["position_m"][1] - 1.0) <= 0.01
+    assert t["yaw_deg"] == pytest.approx(45.0, abs=0.5)  # no yaw drive: nothing turns it back
+    a = res.telemetry.arrays()
+    assert np.degrees(a["yaw"][-1]) == pytest.approx(45.0, abs=0.5)  # the IMU says so too
+
+
+def test_spinning_body_reaches_the_goal_and_odometry_agrees_with_the_plant(
+    plant_cfg: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    """spin@2:rate=1,duration=8, no yaw drive: final ≤ 2 cm by the plant, and the world
+    odometry (encoders in body axes turned by the IMU yaw) within a few mm of the plant."""
+    res = session(plant_cfg, tmp_path, plan=plan_1m, faults=("spin@2:rate=1,duration=8",))
+    t = _truth(res)
+    assert t["final_position_error_m"] <= 0.02
+    assert t["max_tracking_error_m"] <= 0.03
+    a = res.telemetry.arrays()
+    spinning = np.abs(a["dyaw"] - 1.0) < 0.02
+    assert spinning.sum() * plant_cfg.control.period_s > 7.0  # it did spin at ~1 rad/s
+    assert abs(t["yaw_deg"]) > 90.0  # turned well away from its start
+    origin = np.array(t["origin_m"])
+    odometry_vs_plant = np.hypot(*(a["pos"][-1] - (np.array(t["position_m"]) - origin)))
+    assert odometry_vs_plant <= 0.003
+
+
+def test_sim_truth_of_a_yaw_free_run_matches_the_controller(
+    plant_cfg: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    """Without yaw the controller's odometry is the plant's position (same frame, same
+    origin): the truth and the controller agree to the encoder's quantisation."""
+    res = session(plant_cfg, tmp_path, plan=plan_1m)
+    t = _truth(res)
+    s = res.summary
+    assert t["yaw_deg"] == 0.0
+    assert t["final_position_error_m"] == pytest.approx(s["final_position_error_m"], abs=1e-3)
+    assert t["max_tracking_error_m"] == pytest.approx(s["max_tracking_error_m"], abs=1e-3)

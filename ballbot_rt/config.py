@@ -108,6 +108,10 @@ class ControlConfig:
     friction_comp_nm: float = _f(default=0.0, ge=0.0, le=100.0)
     friction_comp_speed_radps: float = _f(default=0.05, gt=0.0, le=10.0)
     friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
+    # heading PID of a yaw drive (control/heading.py): wrap(ψ_ref − ψ) → torque [N·m per rad]
+    heading: PidGains = _f(
+        default=PidGains(kp=1800.0, ki=4000.0, kd=96.0, integral_limit=30.0, derivative_on="error")
+    )
 
     @property
     def period_s(self) -> float:

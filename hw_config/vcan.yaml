@@ -54,6 +54,12 @@ control:
   friction_comp_nm: 4.2
   friction_comp_speed_radps: 0.01   # above: sgn(θ̇); below: blend to the feedback's sign
   friction_comp_torque_nm: 1.0      # near rest: ramp of the feedback torque's sign
+  heading:                  # yaw drive's PID on wrap(ψ_ref − ψ) → torque [N·m/rad] (§8.5)
+    kp: 1800.0              # I_yaw ω² at ω ≈ 30 rad/s (I_yaw = 2 kg·m²)
+    ki: 4000.0
+    kd: 96.0                # 2 ζ ω I_yaw, ζ ≈ 0.8; on ψ̇_ref − ψ̇ (yaw gyro)
+    integral_limit: 30.0    # N·m
+    derivative_on: error
 
 safety:
   tilt_limit_deg: 12.0

@@ -480,8 +480,9 @@ def test_bus_load_numbers_of_design_9_2() -> None:
 
     assert (round(100 * load(500), 1), round(100 * load(500, stuffed=True), 1)) == (29.8, 35.9)
     assert (round(100 * load(1000), 1), round(100 * load(1000, stuffed=True), 1)) == (59.5, 71.7)
-    imu = (7, 6)  # IMU_ANGLES, IMU_RATES (hw_config/ballbot.dbc)
-    assert round(100 * load(500, imu), 1) == 39.7
-    assert round(100 * load(500, imu, stuffed=True), 1) == 47.9
-    assert round(100 * load(1000, imu, stuffed=True)) == 96
+    imu = (8, 8)  # IMU_ANGLES, IMU_RATES (hw_config/ballbot.dbc; yaw re-packed, §8.3)
+    assert round(100 * load(500, imu), 1) == 40.9
+    assert round(100 * load(500, imu, stuffed=True), 1) == 49.4
+    assert round(100 * load(1000, imu)) == 82
+    assert round(100 * load(1000, imu, stuffed=True)) == 99
     assert c.cycle_frame_dlcs(sync_overflow=0)[0] == 0

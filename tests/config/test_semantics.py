@@ -44,7 +44,9 @@ def test_busload_formula_by_hand() -> None:
 
 def test_config_check_and_run_summary_use_the_same_number(hw: HwConfig) -> None:
     summary = bus_load(Codec.from_config(hw), hw)
-    assert summary["load_percent_worst"] == pytest.approx(41.59, abs=0.01)  # IMU frames 8 + 8 bytes (§8.3)
+    assert summary["load_percent_worst"] == pytest.approx(
+        41.59, abs=0.01
+    )  # IMU frames 8 + 8 bytes (§8.3)
     # the bitrate at which the loader starts refusing is where the summary crosses 70 %
     limit_bitrate = summary["load_percent_worst"] / 100.0 * hw.can.bitrate / MAX_WORST_CASE_LOAD
     for bitrate, ok in ((int(limit_bitrate) + 1, True), (int(limit_bitrate) - 1, False)):

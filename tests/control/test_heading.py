@@ -19,7 +19,9 @@ def test_the_error_is_taken_the_short_way_round(hw: HwConfig) -> None:
     # at +179° wanting −179°: 2° to turn *positively*, not 358° back
     i = hc.update(math.radians(-179.0), math.radians(179.0), 0.0, 0.0)
     assert i > 0.0
-    assert wrap_rad(math.pi) == -math.pi and wrap_rad(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_rad(math.pi) == -math.pi and wrap_rad(3 * math.pi / 2) == pytest.approx(
+        -math.pi / 2
+    )
 
 
 def test_current_stays_within_limit_and_slew_and_nan_holds(hw: HwConfig) -> None:

@@ -180,6 +180,8 @@ class DriveConfig:
     # drive disables itself after this without valid commands
     watchdog_s: float = _f(gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
     current_lag_s: float = _f(default=0.0, ge=0.0, le=0.1)  # first-order lag of the current loop
+    # a yaw drive (docs/DESIGN.md §8.5): node can.nodes.drive_z, DRIVE_Z_* in the schedule
+    yaw: bool = _f(default=False)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -418,6 +420,8 @@ def _cross_check(cfg: HwConfig) -> None:
             raise ConfigError(src, f"can.nodes.{name}", f"expected 1..15, got {node_id}")
     if len(set(cfg.can.nodes.values())) != len(cfg.can.nodes):
         raise ConfigError(src, "can.nodes", "node ids must be unique")
+    if cfg.drive.yaw and "drive_z" not in cfg.can.nodes:
+        raise ConfigError(src, "can.nodes", "drive.yaw needs the yaw drive's node id drive_z")
     for name, can_id in cfg.can.ids.items():
         if not 0 <= can_id <= 0x7FF:
             raise ConfigError(

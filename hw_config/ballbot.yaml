@@ -93,14 +93,17 @@ can:
     SYNC: 0x080
     DRIVE_X_CMD: 0x101
     DRIVE_Y_CMD: 0x102
+    DRIVE_Z_CMD: 0x103      # the yaw drive's frames: scheduled only with drive.yaw
     IMU_ANGLES: 0x181
     IMU_RATES: 0x182
     DRIVE_X_STATUS: 0x191
     DRIVE_Y_STATUS: 0x192
+    DRIVE_Z_STATUS: 0x193
     HEARTBEAT_CONTROLLER: 0x701
     HEARTBEAT_IMU: 0x702
     HEARTBEAT_DRIVE_X: 0x703
     HEARTBEAT_DRIVE_Y: 0x704
+    HEARTBEAT_DRIVE_Z: 0x705
   heartbeat_period_s: 0.1
   max_delta_counter: 2
 
@@ -108,6 +111,7 @@ drive:
   encoder_counts_per_rev: 16384
   watchdog_s: 0.05
   current_lag_s: 0.0005
+  yaw: false                # a yaw drive (node drive_z, DRIVE_Z_*; docs/DESIGN.md §8.5)
 
 sim:
   substeps: 4

@@ -43,7 +43,7 @@ import can
 from ..errors import ConfigError, ProtocolError
 from . import crc as _crc
 from .constants import HEADER_SIGNALS, MAX_DLC
-from .schedule import Schedule
+from .schedule import YAW_DRIVE, Schedule
 
 if TYPE_CHECKING:
     from ..config import HwConfig
@@ -185,6 +185,8 @@ class Codec:
         self.database = database  # the cantools Database, ids applied (tools, tests)
         self.dbc_path = dbc_path
         self._schedule: Schedule | None = None
+        # optional nodes of the DBC that are configured (drive.yaw → the yaw drive)
+        self.optional_nodes: frozenset[str] = frozenset()
 
     def __getitem__(self, name: str) -> MessageCodec:
         try:
@@ -205,7 +207,7 @@ class Codec:
     def schedule(self) -> Schedule:
         """The cycle schedule of this DBC (:mod:`.schedule`), derived once."""
         if self._schedule is None:
-            self._schedule = Schedule.from_codec(self)
+            self._schedule = Schedule.from_codec(self, self.optional_nodes)
         return self._schedule
 
     @classmethod
@@ -221,7 +223,9 @@ class Codec:
                 raise ConfigError(
                     cfg.source, f"can.ids.{name}", f"no message {name!r} in {path.name}"
                 )
-        return cls._build(db, path, cfg.can.ids)
+        codec = cls._build(db, path, cfg.can.ids)
+        codec.optional_nodes = frozenset((YAW_DRIVE,)) if cfg.drive.yaw else frozenset()
+        return codec
 
     @classmethod
     def from_dbc(cls, path: str | Path, ids: Mapping[str, int] | None = None) -> Codec:

@@ -31,6 +31,8 @@ if TYPE_CHECKING:
 __all__ = [
     "CONTROLLER",
     "COUNTER_MASK",
+    "OPTIONAL_NODE_MESSAGES",
+    "YAW_DRIVE",
     "ROLE_NAMES",
     "Schedule",
     "counter_delta",
@@ -72,6 +74,18 @@ MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
 }
 COMMAND_MESSAGES: tuple[str, str] = (ROLE_NAMES["drive_x_cmd"], ROLE_NAMES["drive_y_cmd"])
 
+#: The optional yaw drive (docs/DESIGN.md §8.5): a third drive node in the DBC, part of the
+#: schedule (answers, commands, heartbeats, bus load, kernel filters) only when configured
+#: (``drive.yaw``; ``Codec.from_config`` passes it). Its entries follow the x/y drives'.
+YAW_DRIVE = "drive_z"
+OPTIONAL_NODE_MESSAGES: Mapping[str, tuple[str, ...]] = {
+    YAW_DRIVE: ("DRIVE_Z_STATUS", "HEARTBEAT_DRIVE_Z"),
+}
+OPTIONAL_MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
+    YAW_DRIVE: ("Position", "Velocity"),
+}
+OPTIONAL_COMMANDS: Mapping[str, str] = {YAW_DRIVE: "DRIVE_Z_CMD"}
+
 
 def cycle_counter(cycle: int) -> int:
     """The SYNC counter of control cycle ``cycle`` (cycle index mod 16)."""
@@ -106,11 +120,28 @@ class Schedule:
     heartbeats: Mapping[str, str]  # node → its heartbeat message
     senders: Mapping[str, str]  # message → its (single) sender node; ESTOP: any
     roles: Mapping[str, str]  # ROLE_NAMES, validated
+    optional_nodes: tuple[str, ...] = ()  # the optional nodes scheduled (yaw drive)
+
+    @property
+    def has_yaw_drive(self) -> bool:
+        """True when the yaw drive (:data:`YAW_DRIVE`) is part of the schedule."""
+        return YAW_DRIVE in self.optional_nodes
 
     @classmethod
-    def from_codec(cls, codec: Codec) -> Schedule:
-        """Derive the schedule from the codec's DBC; ConfigError if it breaks the roles."""
+    def from_codec(cls, codec: Codec, optional_nodes: frozenset[str] = frozenset()) -> Schedule:
+        """Derive the schedule from the codec's DBC; ConfigError if it breaks the roles.
+
+        ``optional_nodes`` (:data:`OPTIONAL_NODE_MESSAGES`) are scheduled; the DBC's other
+        optional nodes and their messages are left out as if absent."""
         path = str(codec.dbc_path)
+        unknown = set(optional_nodes) - set(OPTIONAL_NODE_MESSAGES)
+        if unknown:
+            raise ConfigError(path, "schedule", f"unknown optional nodes {sorted(unknown)}")
+        left_out = {
+            *(m for n, ms in OPTIONAL_NODE_MESSAGES.items() if n not in optional_nodes for m in ms),
+            *(m for n, m in OPTIONAL_COMMANDS.items() if n not in optional_nodes),
+        }
+        enabled = [n for n in OPTIONAL_NODE_MESSAGES if n in optional_nodes]
 
         def bad(detail: str) -> ConfigError:
             return ConfigError(path, "schedule", detail)
@@ -130,7 +161,7 @@ class Schedule:
         commands: list[Any] = []
         heartbeats: dict[str, str] = {}
         for mc in sorted(codec, key=lambda m: m.frame_id):
-            if mc is estop:
+            if mc is estop or mc.name in left_out:
                 continue
             if len(mc.senders) != 1:
                 raise bad(f"{mc.name} must have exactly one sender, has {list(mc.senders)}")
@@ -151,21 +182,26 @@ class Schedule:
         answer_names = tuple(m.name for m in answers)
         expected = tuple(
             ROLE_NAMES[r] for r in ("imu_angles", "imu_rates", "drive_x_status", "drive_y_status")
-        )
+        ) + tuple(OPTIONAL_NODE_MESSAGES[n][0] for n in enabled)
         if answer_names != expected:
             raise bad(f"cyclic answers are {list(answer_names)}, the controller reads {expected}")
         command_names = tuple(m.name for m in commands)
-        expected_cmd = COMMAND_MESSAGES
+        expected_cmd = COMMAND_MESSAGES + tuple(OPTIONAL_COMMANDS[n] for n in enabled)
         if command_names != expected_cmd:
             raise bad(f"per-cycle commands are {list(command_names)}, expected {expected_cmd}")
-        for node, msgs in NODE_MESSAGES.items():
+        node_messages = {**NODE_MESSAGES, **{n: OPTIONAL_NODE_MESSAGES[n] for n in enabled}}
+        measurements = {
+            **MEASUREMENT_SIGNALS,
+            **{n: OPTIONAL_MEASUREMENT_SIGNALS[n] for n in enabled},
+        }
+        for node, msgs in node_messages.items():
             derived = tuple(
                 n for n in sorted(senders, key=lambda n: codec[n].frame_id) if senders[n] == node
             )
             if derived != msgs:
                 raise bad(f"node {node} sends {list(derived)} in the DBC, expected {list(msgs)}")
             answer_signals = {s for n in msgs if n in answer_names for s in codec[n].signal_names}
-            missing = set(MEASUREMENT_SIGNALS[node]) - answer_signals
+            missing = set(measurements[node]) - answer_signals
             if missing:
                 raise bad(f"node {node}'s answers lack the signals {sorted(missing)}")
         command_nodes = []
@@ -185,6 +221,7 @@ class Schedule:
             heartbeats=heartbeats,
             senders=senders,
             roles=dict(ROLE_NAMES),
+            optional_nodes=tuple(enabled),
         )
 
     @property

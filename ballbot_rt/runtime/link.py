@@ -46,20 +46,22 @@ from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_val
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
 from ..protocol.schedule import CONTROLLER, COUNTER_MASK
 
-# The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y —
-# validated against the DBC) index ``CycleFrames.fresh`` and the telemetry's valid_mask.
-_N_ANSWERS = 4
-_ALL_FRESH = (1 << _N_ANSWERS) - 1
+# The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y
+# and, when configured, the yaw drive — validated against the DBC) index
+# ``CycleFrames.fresh`` and the telemetry's valid_mask.
+_N_ANSWERS = 4  # without the yaw drive
 _HEADER_VALUES = 3  # crc_ok, counter, sender precede the payload in a decoded tuple
 
-# Dispatch codes (small ints: a dict lookup + an if-chain on the hot path).
+# Dispatch codes (small ints: a dict lookup + an if-chain on the hot path); the cyclic
+# answers' codes are their index in ``Schedule.answers``.
 _K_IMU_ANGLES = 0
 _K_IMU_RATES = 1
 _K_DRIVE_X = 2
 _K_DRIVE_Y = 3
-_K_HEARTBEAT = 4
-_K_ESTOP = 5
-_K_OWN = 6  # an id only the controller sends
+_K_DRIVE_Z = 4  # the yaw drive (docs/DESIGN.md §8.5), when scheduled
+_K_HEARTBEAT = 5
+_K_ESTOP = 6
+_K_OWN = 7  # an id only the controller sends
 
 _TWO_PI = 2.0 * math.pi
 _DEG = math.pi / 180.0
@@ -73,17 +75,22 @@ class CycleFrames:
     """
 
     __slots__ = (
+        "all_mask",
         "crc_errors",
         "dphi_x",
         "dphi_y",
         "drive_state_x",
         "drive_state_y",
+        "drive_state_z",
         "dtheta_x",
         "dtheta_y",
+        "dtheta_z",
         "dyaw",
         "estop_sender",
         "fault_bits_x",
         "fault_bits_y",
+        "fault_bits_z",
+        "n_answers",
         "foreign_id",
         "foreign_sender",
         "frames_late",
@@ -98,6 +105,7 @@ class CycleFrames:
         "stale",
         "theta_x",
         "theta_y",
+        "theta_z",
         "tx_errors",
         "tx_errors_last",
         "unknown_frames",
@@ -106,8 +114,10 @@ class CycleFrames:
         "yaw",
     )
 
-    def __init__(self, n_nodes: int) -> None:
-        n = _N_ANSWERS
+    def __init__(self, n_nodes: int, n_answers: int = _N_ANSWERS) -> None:
+        n = n_answers
+        self.n_answers = n
+        self.all_mask = (1 << n) - 1  # fresh_mask when every answer of the cycle is fresh
         self.fresh = [False] * n
         self.stale = [False] * n
         self.fresh_mask = 0
@@ -120,6 +130,9 @@ class CycleFrames:
         self.imu_valid = False
         self.drive_state_x = self.drive_state_y = 0
         self.fault_bits_x = self.fault_bits_y = 0
+        # the yaw drive (if scheduled): body yaw relative to the ball [rad], its rate [rad/s]
+        self.theta_z = self.dtheta_z = 0.0
+        self.drive_state_z = self.fault_bits_z = 0
         self.heartbeat_t = [-math.inf] * n_nodes  # cycle time of the last heartbeat
         # mutate: equivalent[1 → 2] — any value but NodeState.FAULT means "no fault reported"
         self.node_state = [-1] * n_nodes
@@ -138,12 +151,12 @@ class CycleFrames:
     @property
     def all_fresh(self) -> bool:
         """True if every cyclic answer frame of this cycle has arrived."""
-        return self.fresh_mask == _ALL_FRESH
+        return self.fresh_mask == self.all_mask
 
     @property
     def frames_missing(self) -> int:
         """Number of this cycle's cyclic answer frames not received."""
-        return _N_ANSWERS - self.fresh_mask.bit_count()
+        return self.n_answers - self.fresh_mask.bit_count()
 
 
 class ControllerLink:
@@ -161,9 +174,11 @@ class ControllerLink:
         sched = codec.schedule
         self.schedule = sched
         self.node_id = nodes[CONTROLLER]
-        self.node_names = tuple(n for n in nodes if n != CONTROLLER)
+        # the nodes this schedule has (a configured but unscheduled node is not expected)
+        self.node_names = tuple(n for n in nodes if n != CONTROLLER and n in sched.heartbeats)
         self._counts_to_rad = _TWO_PI / cfg.drive.encoder_counts_per_rev
-        self.frames = CycleFrames(len(self.node_names))
+        self.frames = CycleFrames(len(self.node_names), len(sched.answers))
+        self.has_yaw_drive = sched.has_yaw_drive
         # mutate: equivalent[0 → 1] — begin_cycle sets it before any frame is sent or read
         self.sync_counter = 0
         self.rx_total = 0
@@ -195,11 +210,14 @@ class ControllerLink:
         self._sync = codec[sched.sync]
         self._cmd_x = codec[sched.commands[0]]
         self._cmd_y = codec[sched.commands[1]]
+        self._cmd_z = codec[sched.commands[2]] if self.has_yaw_drive else None
         self._hb = codec[sched.heartbeats[CONTROLLER]]
         self._estop = estop
         self._msg_sync = self._sync.message(bytes(self._sync.dlc))
         self._msg_cmd_x = self._cmd_x.message(bytes(self._cmd_x.dlc))
         self._msg_cmd_y = self._cmd_y.message(bytes(self._cmd_y.dlc))
+        cz = self._cmd_z
+        self._msg_cmd_z = cz.message(bytes(cz.dlc)) if cz is not None else None
         self._msg_hb = self._hb.message(bytes(self._hb.dlc))
         self._msg_estop = estop.message(bytes(estop.dlc))
         self._hb_counter = 0
@@ -235,12 +253,17 @@ class ControllerLink:
         """Send SYNC with the current sync counter."""
         self._put(self._msg_sync, self._sync.encode(self.sync_counter, self.node_id))
 
-    def send_commands(self, current_x_a: float, current_y_a: float, enable: bool) -> None:
-        """Send both drive current commands [A] and the enable bit, with the SYNC counter."""
+    def send_commands(
+        self, current_x_a: float, current_y_a: float, enable: bool, current_z_a: float = 0.0
+    ) -> None:
+        """Send the drive current commands [A] (x, y; the yaw drive's when scheduled) and
+        the enable bit, with the SYNC counter."""
         en = 1 if enable else 0
         c = self.sync_counter
         self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
         self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
+        if self._cmd_z is not None:
+            self._put(self._msg_cmd_z, self._cmd_z.encode(c, self.node_id, current_z_a, en))
 
     def send_heartbeat(self, node_state: int) -> None:
         """Send the controller's heartbeat with ``node_state`` (a NodeState value)."""
@@ -277,7 +300,8 @@ class ControllerLink:
         recv = self._recv
         handle = self.handle
         f = self.frames
-        while f.fresh_mask != _ALL_FRESH:
+        all_mask = f.all_mask
+        while f.fresh_mask != all_mask:
             remaining_ns = deadline_ns - now_ns()
             if remaining_ns <= 0:
                 break
@@ -321,7 +345,7 @@ class ControllerLink:
                 f.foreign_id = msg.arbitration_id
                 f.foreign_sender = sender
             return
-        if kind <= _K_DRIVE_Y:
+        if kind <= _K_DRIVE_Z:
             if sender != expected:
                 # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named
                 if f.wrong_sender_id < 0:
@@ -358,11 +382,16 @@ class ControllerLink:
                 f.dtheta_x = values[4]
                 f.drive_state_x = values[5]
                 f.fault_bits_x = fold_fault_values(values, self._fault_first)
-            else:
+            elif kind == _K_DRIVE_Y:
                 f.theta_y = values[3] * self._counts_to_rad
                 f.dtheta_y = values[4]
                 f.drive_state_y = values[5]
                 f.fault_bits_y = fold_fault_values(values, self._fault_first)
+            else:
+                f.theta_z = values[3] * self._counts_to_rad
+                f.dtheta_z = values[4]
+                f.drive_state_z = values[5]
+                f.fault_bits_z = fold_fault_values(values, self._fault_first)
         elif kind == _K_HEARTBEAT:
             if sender != expected:
                 # mutate: equivalent[< → <=] — no dispatched id is 0x000: same frame named

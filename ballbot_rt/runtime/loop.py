@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import can
 
 from ..config import HwConfig
+from ..control.heading import HeadingController
 from ..control.laws import BallbotController, ControlParams
 from ..planner.planfile import Plan
 from ..protocol.constants import NodeState
@@ -191,6 +192,10 @@ class ControlLoop:
         self.ctrl = BallbotController(self.params)
         self._ctrl_x, self._ctrl_y = self.ctrl.x, self.ctrl.y
         self._update_x, self._update_y = self.ctrl.x.update, self.ctrl.y.update
+        # The yaw drive's heading PID (docs/DESIGN.md §8.5) holds the plan's heading, the
+        # world frame's yaw 0 (plans carry no heading of their own yet).
+        self.heading = HeadingController(cfg) if link.has_yaw_drive else None
+        self.heading_ref_rad = 0.0
         self.stop_request: str | None = None  # set from a signal handler: "SIGINT", …
         self.cycle = 0
         self.wall_s = math.nan
@@ -252,6 +257,9 @@ class ControlLoop:
         rows = self._rows
         last_row = self._plan_rows - 1
         cos, sin = math.cos, math.sin
+        all_mask = f.all_mask
+        heading = self.heading
+        col_cz = self._col_cz
         BALANCE, TRACK, HOLD, STOP, FAULT = (
             State.BALANCE, State.TRACK, State.HOLD, State.STOP, State.FAULT,
         )  # fmt: skip
@@ -296,7 +304,7 @@ class ControlLoop:
                 t_in = 0 if lockstep else now_ns()
 
                 # --- measurements and the reference -----------------------------------------
-                if not self._have_origin and f.fresh_mask == 0b1111:
+                if not self._have_origin and f.fresh_mask == all_mask:
                     self._set_origin(f)
                 # World frame (docs/DESIGN.md §8.2): R(ψ) = [[c, −s], [s, c]] turns body axes
                 # into the world; Θ_w = θ + cw is the odometry's world-frame ball angle.
@@ -388,19 +396,25 @@ class ControlLoop:
                         c_psi * ref.dth_y - s_psi * ref.dth_x,
                         c_psi * ref.tau_y - s_psi * ref.tau_x,
                     )  # fmt: skip
+                    cz = (
+                        0.0
+                        if heading is None
+                        else heading.update(self.heading_ref_rad, yaw, 0.0, f.dyaw)
+                    )
                     scale = sm.current_scale(t)
                     if scale != 1.0:
                         cx *= scale
                         cy *= scale
+                        cz *= scale
                     enable = True
                 else:
-                    cx = cy = 0.0
+                    cx = cy = cz = 0.0
                     enable = state is State.ARMED
                 for st in spec.stalls:  # injected controller-side faults (tests, demos)
                     if st.at_s <= t < st.until_s and k % st.every == 0:
                         # mutate: equivalent[1000000.0 → 1000001.0] — a ppm longer stall
                         clock.stall_ns(int(st.ms * 1e6))
-                link.send_commands(cx, cy, enable)
+                link.send_commands(cx, cy, enable, cz)
                 t_cmd = 0 if lockstep else now_ns()
                 if self._estop_repeat and sm.state is FAULT and k > sm.fault_cycle:
                     self._repeat_estop()
@@ -411,6 +425,7 @@ class ControlLoop:
 
                 # --- record ---------------------------------------------------------------
                 record(k, t, f, cx, cy, enable, pos_x, pos_y, pos_ref_x, pos_ref_y)
+                col_cz[k] = cz
                 if lockstep:  # simulated time: no wall-clock measurements
                     col_late[k] = col_collect[k] = col_compute[k] = 0
                 else:
@@ -477,7 +492,7 @@ class ControlLoop:
         """Advance the state machine by one cycle; transitions go to :meth:`_entered`."""
         sm = self.sm
         prev = sm.state
-        ready = f.fresh_mask == 0b1111 and f.imu_valid and all(f.heard)
+        ready = f.fresh_mask == f.all_mask and f.imu_valid and all(f.heard)
         tilt = abs(f.phi_x) if abs(f.phi_x) > abs(f.phi_y) else abs(f.phi_y)
         sm.update(t, k, nodes_ready=ready, tilt_abs_max_rad=tilt, plan_time_s=t - self._t_track)
         new = sm.state
@@ -507,14 +522,14 @@ class ControlLoop:
             c_t, c_state, c_enable, c_valid, c_flate, c_fmiss, c_crc,
             phi_x, phi_y, dphi_x, dphi_y, th_x, th_y, dth_x, dth_y, p_x, p_y,
             phir_x, phir_y, phic_x, phic_y, thr_x, thr_y, posr_x, posr_y,
-            cur_x, cur_y, ds_x, ds_y, c_yaw, c_dyaw,
+            cur_x, cur_y, ds_x, ds_y, c_yaw, c_dyaw, ds_z,
         ) = self._cols  # fmt: skip
         c_t[k] = t
         c_state[k] = int(sm.state)
         c_enable[k] = 1 if enable else 0
         c_valid[k] = f.fresh_mask
         c_flate[k] = f.frames_late
-        c_fmiss[k] = 4 - f.fresh_mask.bit_count()
+        c_fmiss[k] = f.n_answers - f.fresh_mask.bit_count()
         c_crc[k] = f.crc_errors
         phi_x[k] = f.phi_x
         phi_y[k] = f.phi_y
@@ -545,6 +560,7 @@ class ControlLoop:
         ds_y[k] = f.drive_state_y
         c_yaw[k] = f.yaw
         c_dyaw[k] = f.dyaw
+        ds_z[k] = f.drive_state_z
 
     # --- transitions (rare: not on the per-cycle path) ---------------------------------------
 
@@ -565,6 +581,8 @@ class ControlLoop:
         if new is State.BALANCE:
             # Station keeping where the robot stands; controller from rest.
             self.ctrl.reset(0.0, 0.0)
+            if self.heading is not None:
+                self.heading.reset(0.0)
             ref.th_x, ref.th_y = f.theta_x + self._cw_x, f.theta_y + self._cw_y  # Θ_w
             ref.phi_x = ref.phi_y = ref.dphi_x = ref.dphi_y = 0.0
             ref.dth_x = ref.dth_y = ref.tau_x = ref.tau_y = 0.0
@@ -628,7 +646,9 @@ class ControlLoop:
             "pos_x", "pos_y", "phi_ref_x", "phi_ref_y", "phi_c_x", "phi_c_y",
             "theta_ref_x", "theta_ref_y", "pos_ref_x", "pos_ref_y",
             "current_cmd_x", "current_cmd_y", "drive_state_x", "drive_state_y", "yaw", "dyaw",
+            "drive_state_yaw",
         )  # fmt: skip
+        self._col_cz = v["current_cmd_yaw"]
         self._cols = tuple(v[n] for n in names)
 
 

@@ -94,6 +94,7 @@ class SafetyMonitor:
         "_max_rate_radps",
         "_max_track_m",
         "_max_yaw_rate_radps",
+        "_yaw_drive",
         "_names",
         "_node_names",
         "_overrun_in_a_row",
@@ -132,6 +133,7 @@ class SafetyMonitor:
         self._max_rate_radps = math.radians(s.sensor_max_rate_dps)
         self._max_ball_radps = s.sensor_max_ball_speed_radps
         self._max_yaw_rate_radps = math.radians(s.sensor_max_yaw_rate_dps)
+        self._yaw_drive = len(message_names) > 4  # the yaw drive's status is answer 4
         self._invalid_run = [0] * len(message_names)
         self._stale_run = [0] * len(message_names)
         self._overrun_run = 0
@@ -223,6 +225,12 @@ class SafetyMonitor:
             return _drive_reason("drive_x", f.fault_bits_x)
         if fresh[3] and (f.fault_bits_y or f.drive_state_y == DRIVE_STATE_FAULT):
             return _drive_reason("drive_y", f.fault_bits_y)
+        if (
+            self._yaw_drive
+            and fresh[4]
+            and (f.fault_bits_z or f.drive_state_z == DRIVE_STATE_FAULT)
+        ):
+            return _drive_reason("drive_z", f.fault_bits_z)
         hb = f.heartbeat_t
         node_state = f.node_state
         for j in range(len(hb)):
@@ -299,6 +307,8 @@ class SafetyMonitor:
             return _value_reason(self._names[2], f.theta_x, f.dtheta_x, bmax, "rad/s")
         if fresh[3] and not (abs(f.dtheta_y) <= bmax and math.isfinite(f.theta_y)):
             return _value_reason(self._names[3], f.theta_y, f.dtheta_y, bmax, "rad/s")
+        if self._yaw_drive and fresh[4] and not abs(f.dtheta_z) <= ymax:  # body vs ball yaw
+            return _value_reason(self._names[4], f.theta_z, f.dtheta_z, ymax, "rad/s")
         return None
 
 

@@ -63,6 +63,8 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
     "crc_errors": ("i2", "frames with a bad CRC this cycle"),
     "yaw": ("f8", "rad, measured body yaw ψ in [−π, π) (IMU; the world frame is ψ = 0)"),
     "dyaw": ("f8", "rad/s, measured body yaw rate (gyro, body z)"),
+    "current_cmd_yaw": ("f8", "A, current command of the yaw drive (0 without one)"),
+    "drive_state_yaw": ("i1", "DriveState of the yaw drive (0 without one)"),
 }
 
 

@@ -153,31 +153,32 @@ class SimulatedRobot:
         }
 
         nodes = cfg.can.nodes
-        for name in (CONTROLLER, *_faults.SIM_NODES):
+        c = self.codec
+        sched = c.schedule
+        # the nodes played: IMU, x/y drives and, when scheduled, the yaw drive (§8.5)
+        self.node_names: tuple[str, ...] = (*_faults.SIM_NODES, *sched.optional_nodes)
+        for name in (CONTROLLER, *self.node_names):
             if name not in nodes:
                 raise ProtocolError(f"{cfg.source}: can.nodes: missing node {name!r}")
         self.controller_id = nodes[CONTROLLER]
         self.imu_id = nodes["imu"]
-        c = self.codec
-        sched = c.schedule
         self._m_sync = c[sched.sync]
         self._m_estop = c[sched.estop]
-        angles, rates, status_x, status_y = sched.answers  # order validated by the schedule
+        angles, rates, *status = sched.answers  # order validated by the schedule
         self._m_angles = c[angles]
         self._m_rates = c[rates]
-        self._m_status = (c[status_x], c[status_y])
-        self._m_cmd = (c[sched.commands[0]], c[sched.commands[1]])
-        self._m_hb = {n: c[sched.heartbeats[n]] for n in _faults.SIM_NODES}
-        self.drives = (
-            DriveNode(0, "drive_x", nodes["drive_x"]),
-            DriveNode(1, "drive_y", nodes["drive_y"]),
+        self._m_status = tuple(c[n] for n in status)  # by axis: x, y[, yaw]
+        self._m_cmd = tuple(c[n] for n in sched.commands)
+        self._m_hb = {n: c[sched.heartbeats[n]] for n in self.node_names}
+        self.drives = tuple(
+            DriveNode(axis, node, nodes[node]) for axis, node in enumerate(sched.command_nodes)
         )
         # The encoder count wraps like a real one, at the Position field's width (DBC).
         pos_name = _faults.MEASUREMENTS["drive_x"][0]
         pos_bits = next(s.length_bits for s in self._m_status[0].signals if s.name == pos_name)
         self._pos_half = 1 << (pos_bits - 1)
         self._pos_mod = 1 << pos_bits
-        self._cmd_axis = {self._m_cmd[0].frame_id: 0, self._m_cmd[1].frame_id: 1}
+        self._cmd_axis = {mc.frame_id: axis for axis, mc in enumerate(self._m_cmd)}
         self._sync_id = self._m_sync.frame_id
         self._estop_id = self._m_estop.frame_id
         # One reusable frame per message we send (python-can copies on send).
@@ -225,7 +226,7 @@ class SimulatedRobot:
         self._spins = [f for f in self.faults if f.kind == "spin"]
         self._yaw_truth = ImuSample()  # scratch for the spin servo's yaw rate (no allocation)
         self._has_faults = bool(self.faults)
-        self._active: dict[str, list[Fault]] = {n: [] for n in _faults.SIM_NODES}
+        self._active: dict[str, list[Fault]] = {n: [] for n in self.node_names}
         self._bus_faults: list[Fault] = []  # spoof, flood (not tied to a node)
         self._fault_state: dict[Any, Any] = {}  # per-fault memory (latched, captured frames)
         self._last_frame: dict[str, bytes] = {}

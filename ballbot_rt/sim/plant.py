@@ -602,12 +602,13 @@ class Plant:
     # --- the node layer's view (sim/backend.py PlantBackend) ----------------------------
 
     def encoder_angle_rad(self, axis: int) -> float:
-        """Ball angle θ relative to the body of a plane [rad] (what the encoder measures)."""
-        return self.planes[axis].theta
+        """Ball angle θ relative to the body of a plane [rad] (what the encoder measures);
+        axis 2: the body's yaw relative to the ball (= ψ: the floor holds the ball's yaw)."""
+        return self.yaw if axis == 2 else self.planes[axis].theta
 
     def encoder_rate_radps(self, axis: int) -> float:
-        """θ̇ of a plane [rad/s]."""
-        return self.planes[axis].dtheta
+        """θ̇ of a plane [rad/s]; axis 2: ψ̇."""
+        return self.dyaw if axis == 2 else self.planes[axis].dtheta
 
     def imu_truth(self, out: ImuSample) -> None:
         """True pitch = φ_x, roll = φ_y, body rates φ̇ (gyro, §8), yaw ψ in [−π, π) and ψ̇."""

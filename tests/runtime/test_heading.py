@@ -82,3 +82,26 @@ def test_sim_truth_of_a_yaw_free_run_matches_the_controller(
     assert t["yaw_deg"] == 0.0
     assert t["final_position_error_m"] == pytest.approx(s["final_position_error_m"], abs=1e-3)
     assert t["max_tracking_error_m"] == pytest.approx(s["max_tracking_error_m"], abs=1e-3)
+
+
+def with_yaw_drive(cfg: HwConfig) -> HwConfig:
+    """``cfg`` with ``drive.yaw: true`` and the yaw drive's node id."""
+    return tweak(cfg, drive={"yaw": True}, can={"nodes": {**cfg.can.nodes, "drive_z": 5}})
+
+
+def test_yaw_drive_holds_the_heading_within_2_degrees_through_a_spin(
+    plant_cfg: HwConfig, plan_1m: Plan, tmp_path: Path
+) -> None:
+    """drive.yaw: the third drive node on the wire, the heading PID holds the plan's heading
+    (the world frame's yaw 0) against spin@2:rate=1,duration=8 while the robot moves."""
+    cfg = with_yaw_drive(plant_cfg)
+    res = session(cfg, tmp_path, plan=plan_1m, faults=("spin@2:rate=1,duration=8",))
+    t = _truth(res)
+    assert t["final_position_error_m"] <= 0.01 and t["max_tracking_error_m"] <= 0.03
+    a = res.telemetry.arrays()
+    balancing = (a["state"] >= 2) & (a["state"] <= 4)
+    assert np.degrees(np.abs(a["yaw"][balancing])).max() <= 2.0
+    assert abs(t["yaw_deg"]) <= 2.0
+    assert np.abs(a["current_cmd_yaw"]).max() > 1.0  # the yaw drive did the holding
+    assert set(np.unique(a["drive_state_yaw"][balancing])) == {1}  # enabled throughout
+    assert res.summary["bus_load"]["frames_per_cycle"] == 9  # SYNC, 5 answers, 3 commands

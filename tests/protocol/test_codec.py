@@ -28,14 +28,17 @@ NAMES = sorted(
         "SYNC",
         "DRIVE_X_CMD",
         "DRIVE_Y_CMD",
+        "DRIVE_Z_CMD",
         "IMU_ANGLES",
         "IMU_RATES",
         "DRIVE_X_STATUS",
         "DRIVE_Y_STATUS",
+        "DRIVE_Z_STATUS",
         "HEARTBEAT_CONTROLLER",
         "HEARTBEAT_IMU",
         "HEARTBEAT_DRIVE_X",
         "HEARTBEAT_DRIVE_Y",
+        "HEARTBEAT_DRIVE_Z",
     ]
 )
 HEADER = ("CRC", "Counter", "Sender")
@@ -399,8 +402,8 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
             r"share E2EDataID 45057",
         ),
         (
-            ' SG_ Counter : 8|4@1+ (1,0) [0|15] "" IMU,DRIVE_X,DRIVE_Y\n SG_ Sender : 12|4',
-            ' SG_ Counter : 8|3@1+ (1,0) [0|7] "" IMU,DRIVE_X,DRIVE_Y\n SG_ Sender : 12|4',
+            ' SG_ Counter : 8|4@1+ (1,0) [0|15] "" IMU,DRIVE_X,DRIVE_Y,DRIVE_Z\n SG_ Sender : 12|4',
+            ' SG_ Counter : 8|3@1+ (1,0) [0|7] "" IMU,DRIVE_X,DRIVE_Y,DRIVE_Z\n SG_ Sender : 12|4',
             r"SYNC: header signal Counter must be",
         ),
         (

@@ -36,7 +36,7 @@ SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
         },
     ),
 }
-for _axis in "XY":
+for _axis in "XYZ":  # Z: the optional yaw drive (docs/DESIGN.md §8.5)
     SPEC[f"DRIVE_{_axis}_CMD"] = (
         5,
         {"Current": (16, 16, True, 0.001, "A"), "Enable": (32, 1, False, 1, "")},
@@ -55,17 +55,19 @@ for _axis in "XY":
             "FaultUndervoltage": (63, 1, False, 1, ""),
         },
     )
-for _node in ("CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y"):
+for _node in ("CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y", "DRIVE_Z"):
     SPEC[f"HEARTBEAT_{_node}"] = (3, {"NodeState": (16, 8, False, 1, "")})
 
 TRANSMITTER = {
     "SYNC": "CONTROLLER",
     "DRIVE_X_CMD": "CONTROLLER",
     "DRIVE_Y_CMD": "CONTROLLER",
+    "DRIVE_Z_CMD": "CONTROLLER",
     "IMU_ANGLES": "IMU",
     "IMU_RATES": "IMU",
     "DRIVE_X_STATUS": "DRIVE_X",
     "DRIVE_Y_STATUS": "DRIVE_Y",
+    "DRIVE_Z_STATUS": "DRIVE_Z",
 }
 
 
@@ -76,7 +78,7 @@ def db(hw: HwConfig) -> cantools.database.can.Database:
 
 def test_loads_in_strict_mode_and_has_the_spec_messages(db) -> None:
     assert {m.name for m in db.messages} == set(SPEC)
-    assert {n.name for n in db.nodes} == {"CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y"}
+    assert {n.name for n in db.nodes} == {"CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y", "DRIVE_Z"}
 
 
 @pytest.mark.parametrize("name", sorted(SPEC))
@@ -117,7 +119,8 @@ def test_transmitters_and_receivers(db, hw: HwConfig) -> None:
         assert hb.senders == [node.upper()]
     assert db.get_message_by_name("IMU_ANGLES").receivers == {"CONTROLLER"}
     assert db.get_message_by_name("DRIVE_X_CMD").receivers == {"DRIVE_X"}
-    assert db.get_message_by_name("SYNC").receivers == {"IMU", "DRIVE_X", "DRIVE_Y"}
+    assert db.get_message_by_name("DRIVE_Z_CMD").receivers == {"DRIVE_Z"}
+    assert db.get_message_by_name("SYNC").receivers == {"IMU", "DRIVE_X", "DRIVE_Y", "DRIVE_Z"}
 
 
 def test_dbc_ids_equal_yaml_defaults(db, hw: HwConfig) -> None:
@@ -135,8 +138,8 @@ def test_priorities(hw: HwConfig) -> None:
     groups = [
         ["ESTOP"],
         ["SYNC"],
-        ["DRIVE_X_CMD", "DRIVE_Y_CMD"],
-        ["IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS"],
+        ["DRIVE_X_CMD", "DRIVE_Y_CMD", "DRIVE_Z_CMD"],
+        ["IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS", "DRIVE_Z_STATUS"],
         [n for n in ids if n.startswith("HEARTBEAT_")],
     ]
     assert sum(len(g) for g in groups) == len(ids)

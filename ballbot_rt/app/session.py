@@ -628,7 +628,9 @@ def build_summary(
     if robot is not None:
         summary["sim_truth"] = {
             "position_m": list(robot.plant.world_position_m()),
-            "yaw_deg": math.degrees(robot.plant.yaw_rad()),
+            # heading in [−180°, 180°) and the whole turn since the start (counts turns)
+            "yaw_deg": (math.degrees(robot.plant.yaw_rad()) + 180.0) % 360.0 - 180.0,
+            "yaw_turned_deg": math.degrees(robot.plant.yaw_rad()) - cfg.sim.initial_yaw_deg,
             **sim_truth_tracking(robot, a, tracking),
             "fallen": bool(robot.fallen),
             "drives_enabled": [bool(d.enabled) for d in robot.drives],

@@ -360,6 +360,17 @@ def _fmt(v: Any, fmt: str, unit: str = "") -> str:
     )
 
 
+def _truth_lines(s: dict[str, Any]) -> list[str]:
+    """With the simulator: the plan judged by the plant (``sim_truth``, docs/DESIGN.md §8.4)."""
+    t = s.get("sim_truth") or {}
+    if t.get("max_tracking_error_m") is None:
+        return []
+    return [
+        f"  by the plant: final position error {_fmt(t['final_position_error_m'], '.4f', ' m')}"
+        f" · max tracking error {t['max_tracking_error_m']:.4f} m · yaw {t['yaw_deg']:.1f}°"
+    ]
+
+
 def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
     """A summary as text: errors [m], tilt [°], current [A], timing [µs], bus load [%]."""
     from ..app.session import host_stall_lines
@@ -383,6 +394,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
         f"bus load {s['bus_load']['load_percent']:.1f} % "
         f"({s['bus_load']['load_percent_worst']:.1f} % worst case)",
         *host_stall_lines(s),  # in-process real time: host stalls, the safety profile
+        *_truth_lines(s),
         f"  run dir {run_dir}",
     ]
     return "\n".join(lines)

@@ -65,7 +65,8 @@ def test_spinning_body_reaches_the_goal_and_odometry_agrees_with_the_plant(
     a = res.telemetry.arrays()
     spinning = np.abs(a["dyaw"] - 1.0) < 0.02
     assert spinning.sum() * plant_cfg.control.period_s > 7.0  # it did spin at ~1 rad/s
-    assert abs(t["yaw_deg"]) > 90.0  # turned well away from its start
+    assert t["yaw_turned_deg"] > 360.0  # > 8 rad in the window, then it coasts on
+    assert -180.0 <= t["yaw_deg"] < 180.0
     origin = np.array(t["origin_m"])
     odometry_vs_plant = np.hypot(*(a["pos"][-1] - (np.array(t["position_m"]) - origin)))
     assert odometry_vs_plant <= 0.003

@@ -47,6 +47,11 @@ MAX_YAML_NODES = 20_000  # nodes after alias expansion (the schema has ~150)
 MAX_SAFETY_WINDOW_MS = 100.0
 MAX_HEARTBEAT_TIMEOUT_MS = 1000.0  # a node silent this long is gone
 MAX_DRIVE_WATCHDOG_MS = 100.0  # the drives coast at most this long without commands
+PLANT_BACKENDS = ("planar", "mujoco")  # sim.plant (docs/DESIGN.md §8.1)
+# SYNC → command time of the real loop (tools/bench_loop.py --latency, in-process bus:
+# p50 0.16 ms, p99 0.28 ms) rounded up to the simulator's 0.5 ms sub-step (hw_config/ballbot.yaml).
+DEFAULT_COMMAND_DELAY_S = 0.0005
+COMMAND_DELAY_CYCLE = "cycle"  # sim.command_delay_s: one full control period
 
 
 def _f(*, default: Any = dataclasses.MISSING, **bounds: Any) -> Any:
@@ -108,6 +113,8 @@ class ControlConfig:
     friction_comp_nm: float = _f(default=0.0, ge=0.0, le=100.0)
     friction_comp_speed_radps: float = _f(default=0.05, gt=0.0, le=10.0)
     friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
+    # near rest the feedback torque's sign is taken low-passed at this cutoff [Hz], 0 = raw
+    friction_comp_filter_hz: float = _f(default=0.0, ge=0.0, le=1000.0)
     # heading PID of a yaw drive (control/heading.py): wrap(ψ_ref − ψ) → torque [N·m per rad]
     heading: PidGains = _f(
         default=PidGains(kp=1800.0, ki=4000.0, kd=96.0, integral_limit=30.0, derivative_on="error")
@@ -180,7 +187,7 @@ class DriveConfig:
     # drive disables itself after this without valid commands
     watchdog_s: float = _f(gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
     current_lag_s: float = _f(default=0.0, ge=0.0, le=0.1)  # first-order lag of the current loop
-    # a yaw drive (docs/DESIGN.md §8.5): node can.nodes.drive_z, DRIVE_Z_* in the schedule
+    # a yaw drive (docs/DESIGN.md §8.8): node can.nodes.drive_z, DRIVE_Z_* in the schedule
     yaw: bool = _f(default=False)
 
 
@@ -211,12 +218,28 @@ class SimConfig:
     fall_tilt_deg: float = _f(default=30.0, gt=0.0, le=90.0)
     # (x, y) body angles at start
     initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
-    # body yaw at start (docs/DESIGN.md §8.1): the plan's world frame is the IMU's yaw 0
+    # body yaw at start (docs/DESIGN.md §8.4): the plan's world frame is the IMU's yaw 0
     initial_yaw_deg: float = _f(default=0.0, ge=-180.0, le=180.0)
     # IMU yaw errors (own noise stream: the pitch/roll noise sequence is unchanged)
     imu_yaw_noise_deg: float = _f(default=0.0, ge=0.0, le=10.0)
     imu_yaw_rate_noise_dps: float = _f(default=0.0, ge=0.0, le=100.0)
     faults: list[FaultSpec] = _f(default=[])
+    # Plant backend (docs/DESIGN.md §8.1): the planar model of Eq. 1 or the 3-D MuJoCo one.
+    plant: str = _f(default="planar", choices=PLANT_BACKENDS)
+    # MuJoCo steps per control period (RK4; 1 = 2 ms at 500 Hz: within µm of the planar
+    # RK4 at 4 sub-steps, docs/DESIGN.md §8.3). `substeps` is the planar plant's.
+    mujoco_substeps: int = _f(default=1, ge=1, le=100)
+    # MuJoCo plant only (docs/DESIGN.md §8.2): ball–floor friction [sliding (1),
+    # torsional (m), rolling (m)], contact solref [time constant s, damping ratio] and
+    # solimp [d_min, d_max, width m]. Rolling 0 = no rolling resistance (as Eq. 1).
+    floor_friction: list[float] = _f(default=[1.0, 0.01, 0.0], items={"ge": 0.0, "le": 10.0})
+    contact_solref: list[float] = _f(default=[0.001, 1.0], items={"gt": 0.0, "le": 10.0})
+    contact_solimp: list[float] = _f(default=[0.99, 0.999, 0.0001], items={"ge": 0.0, "le": 1.0})
+    # SYNC → command [s]: a number 0 ≤ d ≤ control period, or "cycle" (one full period).
+    # A simulated drive applies a command this long after the SYNC it answers (lockstep;
+    # real time: on arrival); the gain check uses the same delay (docs/DESIGN.md §4.7).
+    # Checked in _cross_check and read through HwConfig.command_delay_s.
+    command_delay_s: Any = _f(default=DEFAULT_COMMAND_DELAY_S)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -231,6 +254,11 @@ class HwConfig:
     drive: DriveConfig
     sim: SimConfig
     source: str = "<defaults>"  # file it was loaded from (not a YAML key)
+
+    @property
+    def command_delay_s(self) -> float:
+        """``sim.command_delay_s`` in seconds ("cycle": control.period_s); 0 ≤ d ≤ period."""
+        return resolve_command_delay_s(self.sim.command_delay_s, self.control.period_s, self.source)
 
     @property
     def dbc_path(self) -> Path:
@@ -435,6 +463,20 @@ def _cross_check(cfg: HwConfig) -> None:
         )
     if len(cfg.sim.initial_tilt_deg) != 2:
         raise ConfigError(src, "sim.initial_tilt_deg", "expected a list of 2 numbers [x, y]")
+    sim = cfg.sim
+    if len(sim.floor_friction) != 3 or sim.floor_friction[0] <= 0.0:
+        raise ConfigError(
+            src, "sim.floor_friction", "expected [sliding > 0, torsional m, rolling m]"
+        )
+    if len(sim.contact_solref) != 2:
+        raise ConfigError(src, "sim.contact_solref", "expected [time constant s, damping ratio]")
+    dmin_dmax_width = sim.contact_solimp
+    if len(dmin_dmax_width) != 3 or not (
+        0.0 < dmin_dmax_width[0] <= dmin_dmax_width[1] < 1.0 and dmin_dmax_width[2] > 0.0
+    ):
+        raise ConfigError(
+            src, "sim.contact_solimp", "expected [d_min, d_max, width m], 0 < d_min ≤ d_max < 1"
+        )
     s = cfg.safety
     # A threshold beyond what the sensors can report never trips.
     for key, value, bound_key, bound in (
@@ -477,6 +519,32 @@ def _cross_check(cfg: HwConfig) -> None:
         raise ConfigError(src, "can.heartbeat_period_s", "must be below safety.heartbeat_timeout_s")
     if cfg.drive.watchdog_s <= cfg.control.period_s:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
+    _ = cfg.command_delay_s  # a number in [0, period] or "cycle"
+
+
+def resolve_command_delay_s(value: Any, period_s: float, source: str = "<defaults>") -> float:
+    """``sim.command_delay_s`` → seconds: "cycle" is ``period_s``; a number must be in [0, period_s]."""
+    key = "sim.command_delay_s"
+    if value == COMMAND_DELAY_CYCLE:
+        return period_s
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(
+            source,
+            key,
+            f"expected a number of seconds or {COMMAND_DELAY_CYCLE!r}, got {_show(value)}",
+        )
+    d = float(value)
+    # A whole period written as a number (0.002 at 500 Hz) is that period, to the ppb.
+    if period_s < d <= period_s * (1.0 + 1e-9):
+        d = period_s
+    if not (math.isfinite(d) and 0.0 <= d <= period_s):
+        raise ConfigError(
+            source,
+            key,
+            f"expected 0 ≤ d ≤ the control period {period_s:g} s (or {COMMAND_DELAY_CYCLE!r}), "
+            f"got {_show(value)}",
+        )
+    return d
 
 
 def _looks_numeric(text: str) -> bool:

@@ -1,7 +1,7 @@
-"""Heading control for a yaw drive (docs/DESIGN.md §8.5): a PID on the wrapped yaw error.
+"""Heading control for a yaw drive (docs/DESIGN.md §8.8): a PID on the wrapped yaw error.
 
 Pure like the rest of ``control``: plain floats, no clock (dt = 1/rate_hz), no I/O. The
-body is a free rigid body in yaw (I_yaw ψ̈ = τ_drive + τ_disturbance, §8.1), so the PID
+body is a free rigid body in yaw (I_yaw ψ̈ = τ_drive + τ_disturbance, §8.4), so the PID
 (``control.heading``: torque per rad of heading error, its derivative on the error rate
 ψ̇_ref − ψ̇ from the yaw gyro) acts on ``wrap(ψ_ref − ψ)`` — the short way round — and its
 torque becomes the yaw drive's current, limited to ``current_headroom · max_current_a``

@@ -56,7 +56,7 @@ from ..fileio import atomic_path, read_npy_header
 from ..model import PLANAR_FIELDS
 
 SCHEMA = "ballbot-plan/1"
-#: meta ``frame``: the one frame plans are in (docs/DESIGN.md §8.2); optional, so plans
+#: meta ``frame``: the one frame plans are in (docs/DESIGN.md §8.5); optional, so plans
 #: written before it was stated load unchanged (they were in this frame already).
 PLAN_FRAME = "world: x, y on the floor where the IMU's yaw is 0, origin where the robot stands"
 COLUMNS = ("phi", "dphi", "ddphi", "theta", "dtheta", "pos", "vel", "tau_ff")

@@ -74,7 +74,7 @@ MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
 }
 COMMAND_MESSAGES: tuple[str, str] = (ROLE_NAMES["drive_x_cmd"], ROLE_NAMES["drive_y_cmd"])
 
-#: The optional yaw drive (docs/DESIGN.md §8.5): a third drive node in the DBC, part of the
+#: The optional yaw drive (docs/DESIGN.md §8.8): a third drive node in the DBC, part of the
 #: schedule (answers, commands, heartbeats, bus load, kernel filters) only when configured
 #: (``drive.yaw``; ``Codec.from_config`` passes it). Its entries follow the x/y drives'.
 YAW_DRIVE = "drive_z"

@@ -192,7 +192,7 @@ class ControlLoop:
         self.ctrl = BallbotController(self.params)
         self._ctrl_x, self._ctrl_y = self.ctrl.x, self.ctrl.y
         self._update_x, self._update_y = self.ctrl.x.update, self.ctrl.y.update
-        # The yaw drive's heading PID (docs/DESIGN.md §8.5) holds the plan's heading, the
+        # The yaw drive's heading PID (docs/DESIGN.md §8.8) holds the plan's heading, the
         # world frame's yaw 0 (plans carry no heading of their own yet).
         self.heading = HeadingController(cfg) if link.has_yaw_drive else None
         self.heading_ref_rad = 0.0
@@ -205,7 +205,7 @@ class ControlLoop:
         self.ref = _Reference()
         self._origin_x = self._origin_y = 0.0  # floor position of the first valid frames
         self._have_origin = False
-        # World-frame odometry (docs/DESIGN.md §8.2): Θ_w = θ + cw, cw += (R(ψ) − I) Δθ —
+        # World-frame odometry (docs/DESIGN.md §8.5): Θ_w = θ + cw, cw += (R(ψ) − I) Δθ —
         # exactly 0.0 while ψ ≡ 0, so the planar run's numbers are unchanged bit for bit.
         self._cw_x = self._cw_y = 0.0
         self._th_prev_x = self._th_prev_y = 0.0  # θ of the last cycle (after the origin)
@@ -306,7 +306,7 @@ class ControlLoop:
                 # --- measurements and the reference -----------------------------------------
                 if not self._have_origin and f.fresh_mask == all_mask:
                     self._set_origin(f)
-                # World frame (docs/DESIGN.md §8.2): R(ψ) = [[c, −s], [s, c]] turns body axes
+                # World frame (docs/DESIGN.md §8.5): R(ψ) = [[c, −s], [s, c]] turns body axes
                 # into the world; Θ_w = θ + cw is the odometry's world-frame ball angle.
                 yaw = f.yaw
                 c_psi = cos(yaw)
@@ -372,7 +372,7 @@ class ControlLoop:
                     or (state is STOP and not sm.done)
                 ):
                     # The world-frame references into body axes, R(−ψ) v = (c vx + s vy,
-                    # −s vx + c vy) (§8.2); the ball-angle reference so that θ_p − θ is the
+                    # −s vx + c vy) (§8.5); the ball-angle reference so that θ_p − θ is the
                     # world error R(−ψ)(θ_ref − Θ_w) in body axes. With ψ = 0 every term is
                     # the reference itself, exactly.
                     cx = update_x(
@@ -566,7 +566,7 @@ class ControlLoop:
 
     def _set_origin(self, f: CycleFrames) -> None:
         """The floor origin: where the robot stands when all four frames first arrive
-        (world frame: the IMU's yaw 0, docs/DESIGN.md §8.2); odometry starts here."""
+        (world frame: the IMU's yaw 0, docs/DESIGN.md §8.5); odometry starts here."""
         r_ball = self._r_ball_m
         c, s = math.cos(f.yaw), math.sin(f.yaw)
         self._origin_x = r_ball * (f.theta_x + (c * f.phi_x - s * f.phi_y))

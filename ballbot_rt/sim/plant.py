@@ -40,7 +40,7 @@ converge to this model as ε → 0 (the Filippov limit of the discontinuous fric
 At rest with |τ| < D_c nothing moves and the friction torque exactly balances τ — no
 high-frequency sign flipping.
 
-Yaw (docs/DESIGN.md §8.1): the body also turns about the vertical, ψ, ψ̇ with inertia
+Yaw (docs/DESIGN.md §8.4): the body also turns about the vertical, ψ, ψ̇ with inertia
 ``model.i_body_yaw_kgm2``, driven by the yaw disturbance ``set_body_torque(2, ·)`` and an
 optional yaw drive ``set_current(2, ·)`` (k_t · i, the same lag as the ball drives). The
 ball's own yaw is held by the floor's torsional grip (no-spin contact): the yaw drive's

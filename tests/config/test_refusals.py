@@ -90,6 +90,27 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
         sub("initial_tilt_deg: [0.0, 0.0]", "initial_tilt_deg: [1000.0, 0.0]"),
         "sim.initial_tilt_deg[0]",
     ),
+    "unknown plant backend": (sub("plant: planar", "plant: bullet"), "sim.plant"),
+    "floor friction of 2 numbers": (
+        sub("floor_friction: [1.0, 0.01, 0.0]", "floor_friction: [1.0, 0.01]"),
+        "sim.floor_friction",
+    ),
+    "no sliding friction": (
+        sub("floor_friction: [1.0, 0.01, 0.0]", "floor_friction: [0.0, 0.01, 0.0]"),
+        "sim.floor_friction",
+    ),
+    "negative contact time constant": (
+        sub("contact_solref: [0.001, 1.0]", "contact_solref: [-0.001, 1.0]"),
+        "sim.contact_solref[0]",
+    ),
+    "contact impedance d_min above d_max": (
+        sub("contact_solimp: [0.99, 0.999, 0.0001]", "contact_solimp: [0.999, 0.99, 0.0001]"),
+        "sim.contact_solimp",
+    ),
+    "zero MuJoCo steps per period": (
+        sub("mujoco_substeps: 1 ", "mujoco_substeps: 0 "),
+        "sim.mujoco_substeps",
+    ),
     "infinite fault argument": (
         sub("faults: []", "faults: [{kind: push, args: {torque: .inf}}]"),
         "sim.faults[0].args.torque",
@@ -160,7 +181,32 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
     ),
     # bus load
     "10 kbit/s bus": (sub("bitrate: 1000000", "bitrate: 10000"), "bus load"),
-    "5 kHz loop on 1 Mbit/s": (sub("rate_hz: 500.0", "rate_hz: 5000.0"), "bus load"),
+    "5 kHz loop on 1 Mbit/s": (  # (a 0.2 ms period: the command delay is one cycle)
+        lambda t: sub("command_delay_s: 0.0005", "command_delay_s: cycle")(
+            sub("rate_hz: 500.0", "rate_hz: 5000.0")(t)
+        ),
+        "bus load",
+    ),
+    "command delay beyond one period": (
+        sub("command_delay_s: 0.0005", "command_delay_s: 0.0025"),
+        "sim.command_delay_s: expected 0 ≤ d ≤ the control period 0.002 s",
+    ),
+    "negative command delay": (
+        sub("command_delay_s: 0.0005", "command_delay_s: -0.0001"),
+        "sim.command_delay_s: expected 0 ≤ d",
+    ),
+    "command delay neither a number nor cycle": (
+        sub("command_delay_s: 0.0005", "command_delay_s: period"),
+        "sim.command_delay_s: expected a number of seconds or 'cycle', got 'period'",
+    ),
+    "command delay true": (
+        sub("command_delay_s: 0.0005", "command_delay_s: true"),
+        "sim.command_delay_s: expected a number of seconds",
+    ),
+    "command delay infinite": (
+        sub("command_delay_s: 0.0005", "command_delay_s: .inf"),
+        "sim.command_delay_s: expected a finite number",
+    ),
     "heartbeats at 1 kHz": (
         sub("heartbeat_period_s: 0.1", "heartbeat_period_s: 0.001"),
         "bus load",

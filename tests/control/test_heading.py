@@ -1,4 +1,4 @@
-"""The heading PID of a yaw drive (control/heading.py, docs/DESIGN.md §8.5)."""
+"""The heading PID of a yaw drive (control/heading.py, docs/DESIGN.md §8.8)."""
 
 from __future__ import annotations
 

@@ -480,7 +480,7 @@ def test_bus_load_numbers_of_design_9_2() -> None:
 
     assert (round(100 * load(500), 1), round(100 * load(500, stuffed=True), 1)) == (29.8, 35.9)
     assert (round(100 * load(1000), 1), round(100 * load(1000, stuffed=True), 1)) == (59.5, 71.7)
-    imu = (8, 8)  # IMU_ANGLES, IMU_RATES (hw_config/ballbot.dbc; yaw re-packed, §8.3)
+    imu = (8, 8)  # IMU_ANGLES, IMU_RATES (hw_config/ballbot.dbc; yaw re-packed, §8.6)
     assert round(100 * load(500, imu), 1) == 40.9
     assert round(100 * load(500, imu, stuffed=True), 1) == 49.4
     assert round(100 * load(1000, imu)) == 82

@@ -36,7 +36,7 @@ SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
         },
     ),
 }
-for _axis in "XYZ":  # Z: the optional yaw drive (docs/DESIGN.md §8.5)
+for _axis in "XYZ":  # Z: the optional yaw drive (docs/DESIGN.md §8.8)
     SPEC[f"DRIVE_{_axis}_CMD"] = (
         5,
         {"Current": (16, 16, True, 0.001, "A"), "Enable": (32, 1, False, 1, "")},
@@ -174,7 +174,7 @@ def test_resolution_fine_enough_for_control(db) -> None:
         assert angles.get_signal_by_name(s).scale <= 0.001
     for s in ("PitchRate", "RollRate", "YawRate"):
         assert rates.get_signal_by_name(s).scale <= 0.01
-    # docs/DESIGN.md §8.3: yaw ≤ 0.011° (0.2 mrad: 0.3 mm of heading error over 1.4 m)
+    # docs/DESIGN.md §8.6: yaw ≤ 0.011° (0.2 mrad: 0.3 mm of heading error over 1.4 m)
     assert angles.get_signal_by_name("Yaw").scale <= 0.011
     assert db.get_message_by_name("DRIVE_X_CMD").get_signal_by_name("Current").scale <= 0.001
 
@@ -201,7 +201,7 @@ def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
 
 
 def test_yaw_frames_round_trip_through_cantools(db, codec) -> None:
-    """The re-packed IMU frames (docs/DESIGN.md §8.3): the codec and cantools agree on yaw
+    """The re-packed IMU frames (docs/DESIGN.md §8.6): the codec and cantools agree on yaw
     and yaw rate, the binary angle wraps at ±180°, and ImuStatus still says valid."""
     angles, rates = codec["IMU_ANGLES"], codec["IMU_RATES"]
     for yaw_deg in (0.0, 45.0, -45.0, 179.98, -180.0, 90.0 + 1e-3):

@@ -1,4 +1,4 @@
-"""The optional yaw drive in the schedule (docs/DESIGN.md §8.5): in the DBC, scheduled only
+"""The optional yaw drive in the schedule (docs/DESIGN.md §8.8): in the DBC, scheduled only
 when ``drive.yaw`` is configured — answers, commands, heartbeats, kernel filters, bus load."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Heading-aware control on a plant with yaw (docs/DESIGN.md §8.1–§8.4), judged by the plant.
+"""Heading-aware control on a plant with yaw (docs/DESIGN.md §8.4–§8.7), judged by the plant.
 
 Lockstep runs of the committed 1 m diagonal with the body turned or spinning; the numbers
 come from ``summary.json`` ``sim_truth`` (the plant's world position), not from the

@@ -1,4 +1,4 @@
-"""The planar plant with yaw (docs/DESIGN.md §8.1): body yaw, rotating body-frame planes,
+"""The planar plant with yaw (docs/DESIGN.md §8.4): body yaw, rotating body-frame planes,
 the world position, the yaw drive."""
 
 from __future__ import annotations

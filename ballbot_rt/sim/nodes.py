@@ -216,7 +216,7 @@ class SimulatedRobot:
                 self._delay_steps * self._period_s / self._substeps,
             )
         # Commands taken at the SYNC instant, applied at t_k + d (lockstep, d > 0).
-        self._pending_a: list[float | None] = [None, None]
+        self._pending_a: list[float | None] = [None] * len(self.drives)  # by drive axis
         self._cpr = cfg.drive.encoder_counts_per_rev
         self._watchdog_s = cfg.drive.watchdog_s
         self._hb_period_s = cfg.can.heartbeat_period_s
@@ -412,7 +412,7 @@ class SimulatedRobot:
     def _apply_pending(self) -> None:
         """Lockstep: the commands taken at the last SYNC reach the plant (t_k + d)."""
         pending = self._pending_a
-        for axis in (0, 1):
+        for axis in range(len(pending)):
             value = pending[axis]
             if value is not None:
                 self.plant.set_current(axis, value)

@@ -60,6 +60,12 @@ control:
   # loop's 0.14 A) and kicked the resting ball into stick–slip; filtered 0.15 A
   # (tools/bench_noise.py, docs/DESIGN.md §3.5). 0 = unfiltered.
   friction_comp_filter_hz: 0.5
+  heading:                  # yaw drive's PID on wrap(ψ_ref − ψ) → torque [N·m/rad] (§8.8)
+    kp: 1800.0              # I_yaw ω² at ω ≈ 30 rad/s (I_yaw = 2 kg·m²)
+    ki: 4000.0
+    kd: 96.0                # 2 ζ ω I_yaw, ζ ≈ 0.8; on ψ̇_ref − ψ̇ (yaw gyro)
+    integral_limit: 30.0    # N·m
+    derivative_on: error
 
 safety:
   tilt_limit_deg: 12.0
@@ -79,6 +85,7 @@ safety:
   sensor_max_angle_deg: 32.0        # |pitch|, |roll| beyond: IMU saturated (wire ±32.767°)
   sensor_max_rate_dps: 300.0        # |body rate| beyond: implausible
   sensor_max_ball_speed_radps: 30.0 # |ball rate| beyond: implausible (≈ 3.2 m/s)
+  sensor_max_yaw_rate_dps: 300.0    # |yaw rate| beyond: implausible
 
 can:
   interface: socketcan      # kernel SocketCAN, like the robot
@@ -97,14 +104,17 @@ can:
     SYNC: 0x080
     DRIVE_X_CMD: 0x101
     DRIVE_Y_CMD: 0x102
+    DRIVE_Z_CMD: 0x103      # the yaw drive's frames: scheduled only with drive.yaw
     IMU_ANGLES: 0x181
     IMU_RATES: 0x182
     DRIVE_X_STATUS: 0x191
     DRIVE_Y_STATUS: 0x192
+    DRIVE_Z_STATUS: 0x193
     HEARTBEAT_CONTROLLER: 0x701
     HEARTBEAT_IMU: 0x702
     HEARTBEAT_DRIVE_X: 0x703
     HEARTBEAT_DRIVE_Y: 0x704
+    HEARTBEAT_DRIVE_Z: 0x705
   heartbeat_period_s: 0.1
   max_delta_counter: 2
 
@@ -112,6 +122,7 @@ drive:
   encoder_counts_per_rev: 16384
   watchdog_s: 0.05
   current_lag_s: 0.0005
+  yaw: false                # a yaw drive (node drive_z, DRIVE_Z_*; docs/DESIGN.md §8.8)
 
 sim:
   substeps: 4
@@ -127,6 +138,9 @@ sim:
   friction_scale: 1.0
   fall_tilt_deg: 30.0
   initial_tilt_deg: [0.0, 0.0]
+  initial_yaw_deg: 0.0      # body yaw at start; plans are in the frame of the IMU's yaw 0
+  imu_yaw_noise_deg: 0.0    # yaw noise/rate noise: off so the planar lockstep run is unchanged
+  imu_yaw_rate_noise_dps: 0.0
   faults: []
   # Plant backend (docs/DESIGN.md §8.1): planar = Eq. 1 per plane (sim/plant.py);
   # mujoco = one rigid body on a ball in 3-D (sim/mujoco_plant.py). --plant overrides it.

@@ -116,6 +116,10 @@ class ControlConfig:
     friction_comp_torque_nm: float = _f(default=1.0, gt=0.0, le=100.0)
     # near rest the feedback torque's sign is taken low-passed at this cutoff [Hz], 0 = raw
     friction_comp_filter_hz: float = _f(default=0.0, ge=0.0, le=1000.0)
+    # heading PID of a yaw drive (control/heading.py): wrap(ψ_ref − ψ) → torque [N·m per rad]
+    heading: PidGains = _f(
+        default=PidGains(kp=1800.0, ki=4000.0, kd=96.0, integral_limit=30.0, derivative_on="error")
+    )
 
     @property
     def period_s(self) -> float:
@@ -149,6 +153,8 @@ class SafetyConfig:
     sensor_max_angle_deg: float = _f(default=32.0, gt=0.0, le=32.767)
     sensor_max_rate_dps: float = _f(default=300.0, gt=0.0, le=327.67)
     sensor_max_ball_speed_radps: float = _f(default=30.0, gt=0.0, le=32.767)
+    # |yaw rate| beyond: implausible (wire ±327.67 °/s; a spinning ballbot stays far below)
+    sensor_max_yaw_rate_dps: float = _f(default=300.0, gt=0.0, le=327.67)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -182,6 +188,8 @@ class DriveConfig:
     # drive disables itself after this without valid commands
     watchdog_s: float = _f(gt=0.0, le=MAX_DRIVE_WATCHDOG_MS / 1000.0)
     current_lag_s: float = _f(default=0.0, ge=0.0, le=0.1)  # first-order lag of the current loop
+    # a yaw drive (docs/DESIGN.md §8.8): node can.nodes.drive_z, DRIVE_Z_* in the schedule
+    yaw: bool = _f(default=False)
 
 
 DRIVE_AXES: tuple[str, ...] = ("x", "y", "yaw")  # ``drives.axes`` names; x and y required
@@ -264,6 +272,11 @@ class SimConfig:
     fall_tilt_deg: float = _f(default=30.0, gt=0.0, le=90.0)
     # (x, y) body angles at start
     initial_tilt_deg: list[float] = _f(default=[0.0, 0.0], items={"ge": -90.0, "le": 90.0})
+    # body yaw at start (docs/DESIGN.md §8.4): the plan's world frame is the IMU's yaw 0
+    initial_yaw_deg: float = _f(default=0.0, ge=-180.0, le=180.0)
+    # IMU yaw errors (own noise stream: the pitch/roll noise sequence is unchanged)
+    imu_yaw_noise_deg: float = _f(default=0.0, ge=0.0, le=10.0)
+    imu_yaw_rate_noise_dps: float = _f(default=0.0, ge=0.0, le=100.0)
     faults: list[FaultSpec] = _f(default=[])
     # Plant backend (docs/DESIGN.md §8.1): the planar model of Eq. 1 or the 3-D MuJoCo one.
     plant: str = _f(default="planar", choices=PLANT_BACKENDS)
@@ -490,6 +503,8 @@ def _cross_check(cfg: HwConfig) -> None:
             raise ConfigError(src, f"can.nodes.{name}", f"expected 1..15, got {node_id}")
     if len(set(cfg.can.nodes.values())) != len(cfg.can.nodes):
         raise ConfigError(src, "can.nodes", "node ids must be unique")
+    if cfg.drive.yaw and "drive_z" not in cfg.can.nodes:
+        raise ConfigError(src, "can.nodes", "drive.yaw needs the yaw drive's node id drive_z")
     for name, can_id in cfg.can.ids.items():
         if not 0 <= can_id <= 0x7FF:
             raise ConfigError(

@@ -53,7 +53,7 @@ examples:
 controller-side fault: stall@T:ms=X[,duration=S] makes the loop thread busy X ms per cycle
 (exercises the overrun budget); every other --fault KIND is injected by the simulator
 (see `ballbot-rt sim --help`); 0 < X ≤ 1000. A whole run (arming + settle + plan + hold, or
---duration) may record at most 256 MiB of telemetry (≈ 207 bytes per cycle).
+--duration) may record at most 256 MiB of telemetry (≈ 232 bytes per cycle).
 Exit: 0 done, 1 internal error, 2 bad input, 3 FAULT (reason printed), 4 completed but
 records incomplete (e.g. disk full).
 """
@@ -406,6 +406,17 @@ def _fmt(v: Any, fmt: str, unit: str = "") -> str:
     )
 
 
+def _truth_lines(s: dict[str, Any]) -> list[str]:
+    """With the simulator: the plan judged by the plant (``sim_truth``, docs/DESIGN.md §8.7)."""
+    t = s.get("sim_truth") or {}
+    if t.get("max_tracking_error_m") is None:
+        return []
+    return [
+        f"  by the plant: final position error {_fmt(t['final_position_error_m'], '.4f', ' m')}"
+        f" · max tracking error {t['max_tracking_error_m']:.4f} m · yaw {t['yaw_deg']:.1f}°"
+    ]
+
+
 def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
     """A summary as text: errors [m], tilt [°], current [A], timing [µs], bus load [%]."""
     from ..app.session import host_stall_lines
@@ -429,6 +440,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
         f"bus load {s['bus_load']['load_percent']:.1f} % "
         f"({s['bus_load']['load_percent_worst']:.1f} % worst case)",
         *host_stall_lines(s),  # in-process real time: host stalls, the safety profile
+        *_truth_lines(s),
         f"  run dir {run_dir}",
     ]
     return "\n".join(lines)

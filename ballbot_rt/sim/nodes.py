@@ -62,7 +62,7 @@ from ..protocol.schedule import CONTROLLER, counter_delta
 from . import faults as _faults
 from .backend import PlantBackend, make_plant
 from .faults import Fault
-from .plant import ImuModel, encoder_counts
+from .plant import ImuModel, ImuSample, encoder_counts
 
 __all__ = ["DriveNode", "SimulatedRobot"]
 
@@ -139,6 +139,7 @@ class SimulatedRobot:
         seed: int | None = None,
         codec: Codec | None = None,
         clock: Callable[[], float] = time.monotonic,
+        truth_rows: int = 0,
     ) -> None:
         self.bus = bus
         self.cfg = cfg
@@ -149,40 +150,45 @@ class SimulatedRobot:
         self.faults: tuple[Fault, ...] = _faults.faults_from_config(cfg) + _faults.as_faults(
             faults, cfg
         )
-        streams = np.random.SeedSequence(self.seed).spawn(1 + len(self.faults))
+        seeds = np.random.SeedSequence(self.seed)
+        streams = seeds.spawn(1 + len(self.faults))
+        (yaw_stream,) = seeds.spawn(1)  # spawned after the others: their draws are unchanged
         self.plant: PlantBackend = make_plant(cfg)
-        self.imu = ImuModel.from_config(cfg, np.random.default_rng(streams[0]))
+        self.imu = ImuModel.from_config(
+            cfg, np.random.default_rng(streams[0]), np.random.default_rng(yaw_stream)
+        )
         # one RNG stream per fault (by identity: two equal faults still draw independently)
         self._fault_rng = {
             id(f): np.random.default_rng(s) for f, s in zip(self.faults, streams[1:], strict=True)
         }
 
         nodes = cfg.can.nodes
-        for name in (CONTROLLER, *_faults.SIM_NODES):
+        c = self.codec
+        sched = c.schedule
+        # the nodes played: IMU, x/y drives and, when scheduled, the yaw drive (§8.8)
+        self.node_names: tuple[str, ...] = (*_faults.SIM_NODES, *sched.optional_nodes)
+        for name in (CONTROLLER, *self.node_names):
             if name not in nodes:
                 raise ProtocolError(f"{cfg.source}: can.nodes: missing node {name!r}")
         self.controller_id = nodes[CONTROLLER]
         self.imu_id = nodes["imu"]
-        c = self.codec
-        sched = c.schedule
         self._m_sync = c[sched.sync]
         self._m_estop = c[sched.estop]
-        angles, rates, status_x, status_y = sched.answers  # order validated by the schedule
+        angles, rates, *status = sched.answers  # order validated by the schedule
         self._m_angles = c[angles]
         self._m_rates = c[rates]
-        self._m_status = (c[status_x], c[status_y])
-        self._m_cmd = (c[sched.commands[0]], c[sched.commands[1]])
-        self._m_hb = {n: c[sched.heartbeats[n]] for n in _faults.SIM_NODES}
-        self.drives = (
-            DriveNode(0, "drive_x", nodes["drive_x"]),
-            DriveNode(1, "drive_y", nodes["drive_y"]),
+        self._m_status = tuple(c[n] for n in status)  # by axis: x, y[, yaw]
+        self._m_cmd = tuple(c[n] for n in sched.commands)
+        self._m_hb = {n: c[sched.heartbeats[n]] for n in self.node_names}
+        self.drives = tuple(
+            DriveNode(axis, node, nodes[node]) for axis, node in enumerate(sched.command_nodes)
         )
         # The encoder count wraps like a real one, at the Position field's width (DBC).
         pos_name = _faults.MEASUREMENTS["drive_x"][0]
         pos_bits = next(s.length_bits for s in self._m_status[0].signals if s.name == pos_name)
         self._pos_half = 1 << (pos_bits - 1)
         self._pos_mod = 1 << pos_bits
-        self._cmd_axis = {self._m_cmd[0].frame_id: 0, self._m_cmd[1].frame_id: 1}
+        self._cmd_axis = {mc.frame_id: axis for axis, mc in enumerate(self._m_cmd)}
         self._sync_id = self._m_sync.frame_id
         self._estop_id = self._m_estop.frame_id
         # One reusable frame per message we send (python-can copies on send).
@@ -210,7 +216,7 @@ class SimulatedRobot:
                 self._delay_steps * self._period_s / self._substeps,
             )
         # Commands taken at the SYNC instant, applied at t_k + d (lockstep, d > 0).
-        self._pending_a: list[float | None] = [None, None]
+        self._pending_a: list[float | None] = [None] * len(self.drives)  # by drive axis
         self._cpr = cfg.drive.encoder_counts_per_rev
         self._watchdog_s = cfg.drive.watchdog_s
         self._hb_period_s = cfg.can.heartbeat_period_s
@@ -245,8 +251,10 @@ class SimulatedRobot:
         )
         _faults.check_fault_targets(self.faults, self.codec)
         self._pushes = [f for f in self.faults if f.kind == "push"]
+        self._spins = [f for f in self.faults if f.kind == "spin"]
+        self._yaw_truth = ImuSample()  # scratch for the spin servo's yaw rate (no allocation)
         self._has_faults = bool(self.faults)
-        self._active: dict[str, list[Fault]] = {n: [] for n in _faults.SIM_NODES}
+        self._active: dict[str, list[Fault]] = {n: [] for n in self.node_names}
         self._bus_faults: list[Fault] = []  # spoof, flood (not tied to a node)
         self._fault_state: dict[Any, Any] = {}  # per-fault memory (latched, captured frames)
         self._last_frame: dict[str, bytes] = {}
@@ -282,6 +290,10 @@ class SimulatedRobot:
             raise bad.error(f"fault kind {bad.kind} needs drives.profile: cia402")
         # The simulated drive train is the profile's (not the native drive nodes) when set
         self._profile_drives = self.odrive is not None or self.cia402 is not None
+        # The plant's world position at each SYNC (row = SYNC index), preallocated: the
+        # run's summary judges tracking by it (``summary.json`` ``sim_truth``).
+        self.truth_pos_m = np.zeros((max(0, int(truth_rows)), 2))
+        self._truth_rows = self.truth_pos_m.shape[0]
 
     # --- public API ---------------------------------------------------------------------
 
@@ -391,6 +403,9 @@ class SimulatedRobot:
                 self._t0_mono = mono
             self._advance_to_mono(mono)
             now = mono
+        i = self.sync_count
+        if i < self._truth_rows:
+            self.truth_pos_m[i] = self.plant.world_position_m()
         self.sync_count += 1
         self.sync_counter = counter
         t = self.plant.t_s
@@ -451,7 +466,7 @@ class SimulatedRobot:
     def _apply_pending(self) -> None:
         """Lockstep: the commands taken at the last SYNC reach the plant (t_k + d)."""
         pending = self._pending_a
-        for axis in (0, 1):
+        for axis in range(len(pending)):
             value = pending[axis]
             if value is not None:
                 self.plant.set_current(axis, value)
@@ -501,18 +516,22 @@ class SimulatedRobot:
         s = self.imu.sample(self.plant)
         pitch = s.pitch_rad * _DEG
         roll = s.roll_rad * _DEG
+        yaw = s.yaw_rad * _DEG  # in [−180°, 180°): the wire's binary angle wraps there
         dpitch = s.pitch_rate_radps * _DEG
         droll = s.roll_rate_radps * _DEG
+        dyaw = s.yaw_rate_radps * _DEG
         if self._has_faults and self._active["imu"]:
-            pitch, roll, dpitch, droll = self._frozen_values("imu", (pitch, roll, dpitch, droll))
-            self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, IMU_STATUS_VALID))
-            self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll))
+            pitch, roll, yaw, dpitch, droll, dyaw = self._frozen_values(
+                "imu", (pitch, roll, yaw, dpitch, droll, dyaw)
+            )
+            self._emit_faulty("imu", self._m_angles, counter, (pitch, roll, yaw, IMU_STATUS_VALID))
+            self._emit_faulty("imu", self._m_rates, counter, (dpitch, droll, dyaw))
         else:
             self._send(
                 self._m_angles,
-                self._m_angles.encode(counter, imu_id, pitch, roll, IMU_STATUS_VALID),
+                self._m_angles.encode(counter, imu_id, pitch, roll, yaw, IMU_STATUS_VALID),
             )
-            self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll))
+            self._send(self._m_rates, self._m_rates.encode(counter, imu_id, dpitch, droll, dyaw))
         if self._profile_drives:  # the profile's drives answer (remote requests / TPDOs)
             return
         cpr = self._cpr
@@ -587,19 +606,35 @@ class SimulatedRobot:
     # --- real time --------------------------------------------------------------------
 
     def _advance(self, n: int) -> None:
-        if self._pushes:
+        if self._pushes or self._spins:
             plant = self.plant
             for _ in range(n):
                 t = plant.t_s
-                tau = [0.0, 0.0]
-                for f in self._pushes:
-                    if f.active(t):
-                        tau[0 if f.args["axis"] == "x" else 1] += f.args["torque"]
-                plant.set_body_torque(0, tau[0])
-                plant.set_body_torque(1, tau[1])
+                if self._pushes:
+                    tau = [0.0, 0.0]
+                    for f in self._pushes:
+                        if f.active(t):
+                            tau[0 if f.args["axis"] == "x" else 1] += f.args["torque"]
+                    plant.set_body_torque(0, tau[0])
+                    plant.set_body_torque(1, tau[1])
+                if self._spins:
+                    plant.set_body_torque(2, self._spin_torque(t))
                 plant.step()
         else:
             self.plant.advance(n)
+
+    def _spin_torque(self, t: float) -> float:
+        """Yaw disturbance of the active ``spin`` faults: a torque servo on the plant's yaw
+        rate, τ = I_yaw (rate − ψ̇) / SPIN_SERVO_S, bounded by ``SPIN_MAX_TORQUE_NM``."""
+        tau = 0.0
+        truth = self._yaw_truth
+        for f in self._spins:
+            if f.active(t):
+                self.plant.imu_truth(truth)
+                i_yaw = self.plant.spec.i_yaw_kgm2
+                tau += i_yaw * (f.args["rate"] - truth.yaw_rate_radps) / _faults.SPIN_SERVO_S
+        lim = _faults.SPIN_MAX_TORQUE_NM
+        return lim if tau > lim else (-lim if tau < -lim else tau)
 
     def _advance_to_mono(self, mono: float) -> None:
         """Real time: integrate whole sub-steps up to the wall-clock time (after 1st SYNC)."""
@@ -654,7 +689,7 @@ class SimulatedRobot:
             self._active[n] = []
         bus_faults = []
         for i, f in enumerate(self.faults):
-            if f.kind == "push":
+            if f.kind == "push" or f.kind == "spin":  # physical: applied per sub-step
                 continue
             if f.kind in _faults.CIA402_LATCHED:
                 continue  # latched: applied by the CiA 402 drives (sim/cia402.py, tick)

@@ -59,7 +59,10 @@ def test_frame_ids_are_node_shifted_by_five() -> None:
     assert od.split_id(0x229) == (17, od.Cmd.GET_ENCODER_ESTIMATES)
 
 
-_F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+# float32 within the DBC signals' declared range [-3.4e38, 3.4e38] (float32 max is 3.4028e38)
+_F32 = st.floats(
+    -3.3999999521443642e38, 3.3999999521443642e38, width=32, allow_nan=False, allow_infinity=False
+)
 _U32 = st.integers(0, 2**32 - 1)
 
 

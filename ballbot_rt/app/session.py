@@ -61,6 +61,7 @@ from ..runtime.telemetry import (
     write_summary,
     write_telemetry,
 )
+from .replay import CONFIG_FILE, record_run_inputs
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -489,6 +490,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
         )
         summary["can_log"] = log_error or "can.log"
         summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        try:  # what `ballbot-rt replay` needs: config.yaml and the replay section
+            summary["replay"] = record_run_inputs(run_dir, opts, iface_eff)
+        except OSError as exc:
+            lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
         arrays = tel.arrays()
         meta = {
             "schema": TELEMETRY_SCHEMA,

@@ -1,4 +1,4 @@
-"""``ballbot-rt``: the on-board program (run, balance, check, report) and the simulator (sim).
+"""``ballbot-rt``: the on-board program (run, balance, check, report, replay) and the simulator (sim).
 
 Each sub-command lives in its own module exposing ``add_parser(subparsers)``; the
 parser's ``func`` default is called with the parsed namespace and returns the exit code.
@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 from .common import DEBUG_FLAG, ArgumentParser, join_negative_values, run_main
 
-SUBCOMMAND_MODULES = ("run_cmd", "sim_cmd")
+SUBCOMMAND_MODULES = ("run_cmd", "sim_cmd", "replay_cmd")
 #: Value-taking options whose value may start with '-' (the type then refuses it with
 #: its bound instead of argparse saying "expected one argument").
 NUMBER_OPTIONS = frozenset(

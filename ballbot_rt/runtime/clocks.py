@@ -1,16 +1,17 @@
 """The loop's clocks: the robot's monotonic clock, the simulated time of in-process
-real-time ``--sim`` (paused while the host freezes the process), and a clock that moves
-only when told (deterministic timing tests). One interface: ``now_ns``,
-``sleep_until_ns``, ``stall_ns``.
+real-time ``--sim`` (paused while the host freezes the process), a clock that moves
+only when told (deterministic timing tests), and the recorded deadlines of a run being
+replayed (``ballbot-rt replay``). One interface: ``now_ns``, ``sleep_until_ns``,
+``stall_ns``.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
-__all__ = ["MonotonicClock", "SimTimeClock", "SimTimeView", "SimulatedClock"]
+__all__ = ["MonotonicClock", "ReplayClock", "SimTimeClock", "SimTimeView", "SimulatedClock"]
 
 
 class MonotonicClock:
@@ -287,3 +288,43 @@ class SimulatedClock:
     def stall_ns(self, duration_ns: int) -> None:
         """Advance simulated time by ``duration_ns`` [ns]."""
         self.t_ns += duration_ns
+
+
+class ReplayClock:
+    """The deadlines of a recorded real-time run, for its replay (docs/DESIGN.md §10).
+
+    While a cycle runs, time stands at its deadline: the sensor deadline never expires,
+    so what the controller sees in the cycle is exactly the recorded frames the replay
+    hands it. :meth:`end_cycle` (called once the cycle's commands are sent) moves time to
+    ``skipped[k]`` periods past cycle k's deadline, so the loop's own deadline arithmetic
+    skips the periods the run skipped (its telemetry ``skipped_periods``) and sees the
+    same overruns; ``t`` of every cycle comes out as recorded. Stalls cost nothing here:
+    their effect is in the recorded skips.
+    """
+
+    def __init__(self, period_ns: int, skipped: Sequence[int]) -> None:
+        self.period_ns = period_ns
+        self._skipped = skipped
+        self.t_ns = 0
+        self._deadline_ns = 0  # the deadline of cycle ``cycle``
+        self.cycle = 0
+
+    def now_ns(self) -> int:
+        """Replayed time [ns] (0 at the first cycle's deadline)."""
+        return self.t_ns
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        """Jump to ``deadline_ns`` [ns] if it is later (no real wait)."""
+        if deadline_ns > self.t_ns:
+            self.t_ns = deadline_ns
+
+    def stall_ns(self, duration_ns: int) -> None:
+        """No time passes: the recorded skips already hold what a stall did."""
+
+    def end_cycle(self) -> None:
+        """This cycle's commands are out: time to where the recorded run was when it ended."""
+        k = self.cycle
+        missed = self._skipped[k] if k < len(self._skipped) else 0
+        self.t_ns = self._deadline_ns + missed * self.period_ns
+        self._deadline_ns += (1 + missed) * self.period_ns
+        self.cycle = k + 1

@@ -48,7 +48,7 @@ from ..config import HwConfig
 from ..control.laws import BallbotController, ControlParams
 from ..planner.planfile import Plan
 from ..protocol.constants import NodeState
-from .clocks import MonotonicClock, SimTimeView, SimulatedClock
+from .clocks import MonotonicClock, ReplayClock, SimTimeView, SimulatedClock
 from .link import ControllerLink, CycleFrames
 from .reasons import Fault, FaultReason
 from .safety import SafetyMonitor
@@ -162,7 +162,7 @@ class ControlLoop:
         telemetry: Telemetry,
         *,
         poll: Callable[[], object] | None = None,
-        clock: MonotonicClock | SimTimeView | SimulatedClock | None = None,
+        clock: MonotonicClock | SimTimeView | SimulatedClock | ReplayClock | None = None,
     ) -> None:
         if spec.lockstep and clock is not None:
             raise ValueError("lockstep runs on simulated time: no clock")
@@ -248,6 +248,8 @@ class ControlLoop:
             State.BALANCE, State.TRACK, State.HOLD, State.STOP, State.FAULT,
         )  # fmt: skip
         col_late, col_collect, col_compute = self._col_late, self._col_collect, self._col_compute
+        col_rx = self._col_rx
+        rx_seen = link.rx_total  # frames received before this cycle (replay: docs/DESIGN.md §10)
         overrun = False
         overruns = 0
         skipped_total = 0
@@ -362,6 +364,9 @@ class ControlLoop:
 
                 # --- record ---------------------------------------------------------------
                 record(k, t, f, cx, cy, enable, pos_x, pos_y, pos_ref_x, pos_ref_y)
+                rx_now = link.rx_total  # which can.log frames this cycle saw (replay)
+                col_rx[k] = rx_now - rx_seen
+                rx_seen = rx_now
                 if lockstep:  # simulated time: no wall-clock measurements
                     col_late[k] = col_collect[k] = col_compute[k] = 0
                 else:
@@ -567,6 +572,7 @@ class ControlLoop:
         v = tel.views
         self._col_skipped, self._col_late = v["skipped_periods"], v["lateness_ns"]
         self._col_collect, self._col_compute = v["collect_ns"], v["compute_ns"]
+        self._col_rx = v["rx_frames"]
         names = (
             "t", "state", "enable", "valid_mask", "frames_late", "frames_missing", "crc_errors",
             "phi_x", "phi_y", "dphi_x", "dphi_y", "theta_x", "theta_y", "dtheta_x", "dtheta_y",

@@ -61,6 +61,7 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
     "frames_late": ("i2", "cyclic frames of an earlier cycle received this cycle"),
     "frames_missing": ("i2", "cyclic frames not received valid by the sensor deadline"),
     "crc_errors": ("i2", "frames with a bad CRC this cycle"),
+    "rx_frames": ("i4", "frames the controller received this cycle (replay: which can.log frames)"),
 }
 
 

@@ -246,8 +246,8 @@ def load_recording(run_dir: str | Path, hw: str | Path | None = None) -> Recordi
     if len(starts) - 1 != n:
         raise _bad(
             d,
-            f"can.log holds {len(starts) - 1} cycles, telemetry.npz {n}: truncated or not this "
-            "run's log",
+            f"can.log holds {len(starts) - 1} cycles, telemetry.npz {n}: truncated, or not "
+            "this run's log (another run, another DBC)",
         )
     if n:
         sync = codec[codec.schedule.sync]

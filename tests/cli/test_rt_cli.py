@@ -44,7 +44,12 @@ def test_balance_lockstep_writes_a_run_dir_and_report_reads_it(capsys, tmp_path:
     )
     assert code == 0, err
     (run_dir,) = tmp_path.iterdir()
-    assert {p.name for p in run_dir.iterdir()} == {"telemetry.npz", "can.log", "summary.json"}
+    assert {p.name for p in run_dir.iterdir()} == {
+        "telemetry.npz",
+        "can.log",
+        "summary.json",
+        "config.yaml",
+    }
     assert "completed" in out and str(run_dir) in out
     summary = json.loads((run_dir / "summary.json").read_text())
     with np.load(run_dir / "telemetry.npz", allow_pickle=False) as z:

@@ -49,7 +49,7 @@ examples:
 controller-side fault: stall@T:ms=X[,duration=S] makes the loop thread busy X ms per cycle
 (exercises the overrun budget); every other --fault KIND is injected by the simulator
 (see `ballbot-rt sim --help`); 0 < X ≤ 1000. A whole run (arming + settle + plan + hold, or
---duration) may record at most 256 MiB of telemetry (≈ 207 bytes per cycle).
+--duration) may record at most 256 MiB of telemetry (≈ 211 bytes per cycle).
 Exit: 0 done, 1 internal error, 2 bad input, 3 FAULT (reason printed), 4 completed but
 records incomplete (e.g. disk full).
 """

@@ -169,3 +169,31 @@ def test_hw_with_other_ids_is_refused(capsys, good_run, tmp_path) -> None:
     shutil.copy(HW_YAML.parent / "ballbot.dbc", tmp_path / "ballbot.dbc")
     code, _, err = run_cli(capsys, "replay", str(good_run), "--hw", str(other))
     assert code == 2 and len(err.splitlines()) == 1 and "can.ids" in err, err
+
+
+@pytest.mark.slow
+def test_run_stopped_by_sigint_replays_identically(tmp_path) -> None:
+    # The stop request is not on the wire: the replay requests it again before the first
+    # STOP cycle the telemetry shows (docs/DESIGN.md §10.2).
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    exe = [sys.executable, "-m", "ballbot_rt.cli.rt"]
+    proc = subprocess.Popen(
+        [*exe, "balance", "--sim", "--lockstep", "--duration", "600", "--log-dir",
+         str(tmp_path), "-q"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    while not list(tmp_path.glob("*/can.log.tmp-*")) and proc.poll() is None:
+        time.sleep(0.05)  # wait for the run, not for a time: the run dir's log exists
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=120) == 0
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["end"] == "SIGINT"
+    done = subprocess.run([*exe, "replay", str(run_dir)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "identical" in done.stdout

@@ -60,3 +60,34 @@ def test_timing_columns_measure_the_loops_own_work(hw, tmp_path) -> None:
     assert (a["collect_ns"] > 0).all() and (a["compute_ns"] > 0).all()
     assert (a["collect_ns"] < 1e6).all() and (a["compute_ns"] < 1e6).all()
     assert res.summary["overruns"] == 0 and not a["skipped_periods"].any()
+
+
+def test_replay_clock_reproduces_the_loops_skips_and_deadlines() -> None:
+    # The loop's own arithmetic (runtime/loop.py, docs/DESIGN.md §5.2), driven by a
+    # ReplayClock that is told each recorded cycle's skips: the same skips, the same t.
+    from ballbot_rt.runtime.clocks import ReplayClock
+
+    period_ns = 2_000_000
+    skipped = [0, 0, 3, 0, 1, 1, 0, 7, 0]
+    clock = ReplayClock(period_ns, skipped)
+    t0 = clock.now_ns()
+    deadline = t0
+    seen, times = [], []
+    for _k in range(len(skipped)):
+        now = clock.now_ns()
+        if now < deadline:
+            clock.sleep_until_ns(deadline)
+            now = clock.now_ns()
+        assert now == deadline  # never late: the sensor deadline cannot cut a cycle short
+        times.append(deadline - t0)
+        clock.stall_ns(50 * period_ns)  # an injected stall: its effect is in the skips
+        assert clock.now_ns() == deadline
+        clock.end_cycle()  # the cycle's commands are out
+        deadline += period_ns
+        now = clock.now_ns()
+        missed = (now - deadline) // period_ns + 1 if now >= deadline else 0
+        deadline += missed * period_ns
+        seen.append(missed)
+    assert seen == skipped
+    expected = [period_ns * (k + sum(skipped[:k])) for k in range(len(skipped))]
+    assert times == expected

@@ -19,7 +19,8 @@ first difference is decoded (message, signal, recorded vs replayed value). With 
 config (``--hw``) the difference is the point: per-axis current differences, the first
 divergent cycle, a figure.
 
-What the run used is in the run dir (written by :func:`record_run_inputs` at run time):
+What the run used is in the run dir (written at run time: :func:`write_run_config`,
+:func:`replay_section`):
 ``config.yaml`` (the hardware YAML's values as loaded, the DBC by absolute path) and
 ``summary.json`` ``replay`` (DBC and plan sha256, the plan's path, the run spec).
 """
@@ -77,28 +78,37 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def record_run_inputs(run_dir: Path, opts: SessionOptions, interface: str) -> dict[str, Any]:
-    """Write ``config.yaml`` into ``run_dir``; return summary.json's ``replay`` section."""
-    cfg = opts.cfg
+def write_run_config(run_dir: Path, cfg: HwConfig) -> None:
+    """``run_dir/config.yaml``: the YAML's values as loaded (the DBC by absolute path)."""
     data = config_to_dict(cfg)
     data.pop("source", None)
-    dbc = cfg.dbc_path.resolve()
-    data["can"]["dbc"] = str(dbc)  # the same DBC wherever the copy is read from
+    data["can"]["dbc"] = str(cfg.dbc_path.resolve())  # the same DBC wherever it is read from
     text = (
         f"# The hardware configuration of this run, as loaded from {cfg.source}\n"
         "# (ballbot-rt replay reads it; the DBC by absolute path, checked by sha256).\n"
         + yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     )
     write_bytes_atomic(run_dir / CONFIG_FILE, text.encode("utf-8"))
+
+
+def _sha256_or_none(path: Path) -> str | None:
+    try:
+        return _sha256(path)
+    except OSError:  # gone since the start: the run's records still get written
+        return None
+
+
+def replay_section(opts: SessionOptions, interface: str) -> dict[str, Any]:
+    """summary.json's ``replay`` section: DBC and plan sha256, plan path, the run spec."""
     spec = opts.spec
     plan_path = opts.plan_path
     plan_abs = str(Path(plan_path).resolve()) if plan_path else None
     return {
         "schema": REPLAY_SCHEMA,
         "config": CONFIG_FILE,
-        "dbc_sha256": _sha256(dbc),
+        "dbc_sha256": _sha256_or_none(opts.cfg.dbc_path),
         "plan": plan_abs,
-        "plan_sha256": _sha256(Path(plan_abs)) if plan_abs else None,
+        "plan_sha256": _sha256_or_none(Path(plan_abs)) if plan_abs else None,
         "balance_duration_s": spec.balance_duration_s,
         "feedforward_arg": spec.feedforward,
         "interface": interface,

@@ -61,7 +61,7 @@ from ..runtime.telemetry import (
     write_summary,
     write_telemetry,
 )
-from .replay import CONFIG_FILE, record_run_inputs
+from .replay import CONFIG_FILE, replay_section, write_run_config
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -490,10 +490,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
         )
         summary["can_log"] = log_error or "can.log"
         summary["frames"]["logged"] = logger.frames if logger is not None else 0
-        try:  # what `ballbot-rt replay` needs: config.yaml and the replay section
-            summary["replay"] = record_run_inputs(run_dir, opts, iface_eff)
-        except OSError as exc:
-            lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
+        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
         arrays = tel.arrays()
         meta = {
             "schema": TELEMETRY_SCHEMA,
@@ -516,6 +513,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
             write_summary(run_dir / "summary.json", summary)
         except OSError as exc:
             lost.append(f"summary.json not written ({_why(exc)})")
+        try:  # last: the run's own records come first on a full disk
+            write_run_config(run_dir, opts.cfg)
+        except OSError as exc:
+            lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
     finally:
         # The loop's handlers (a stop request, harmless now) stay until the records are
         # written: a signal must not interrupt the write-up.

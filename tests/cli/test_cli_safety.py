@@ -144,7 +144,8 @@ def test_full_disk_during_a_run_exit_4_one_line_no_temp_files(capsys, tmp_path: 
     (line,) = err.splitlines()
     assert line.startswith("warning: records incomplete (exit 4): can.log not written (No space")
     assert "telemetry.npz not written (No space left on device)" in line
-    assert names == ["summary.json"]  # no can.log/telemetry temp files left behind
+    # no can.log/telemetry temp files left behind; the small config.yaml is written last
+    assert names == ["config.yaml", "summary.json"]
     assert summary["records_incomplete"] and summary["end"] == "completed"
     # the loop did not notice: the same run, cycle for cycle
     for key in ("cycles", "end", "final_state", "final_position_m", "max_current_a"):

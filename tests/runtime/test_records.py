@@ -62,7 +62,7 @@ def test_can_log_and_telemetry_lost_exit_4(hw, tmp_path, monkeypatch, undisturbe
     assert lost[0].startswith("can.log not written (No space left on device, ")
     assert "frames lost" in lost[0]
     assert lost[1] == "telemetry.npz not written (No space left on device)"
-    assert sorted(p.name for p in res.run_dir.iterdir()) == ["summary.json"]
+    assert sorted(p.name for p in res.run_dir.iterdir()) == ["config.yaml", "summary.json"]
     summary = json.loads((res.run_dir / "summary.json").read_text())
     assert summary["records_incomplete"] == lost and summary["end"] == "completed"
     arrays = res.telemetry.arrays()  # the loop ran exactly as without the full disk
@@ -84,7 +84,7 @@ def test_nothing_fits_not_even_the_summary(hw, tmp_path, monkeypatch) -> None:
     res = session(hw, tmp_path, balance_duration_s=0.3)
     assert res.exit_code == 4
     assert [s.split(" ")[0] for s in res.extras["records_incomplete"]] == [
-        "can.log", "telemetry.npz", "summary.json"
+        "can.log", "telemetry.npz", "summary.json", "config.yaml"
     ]  # fmt: skip
     assert list(res.run_dir.iterdir()) == []  # and no temp file
 

@@ -1,4 +1,4 @@
-"""The run's three files come through one atomic writer: same permissions, no temp left."""
+"""The run's files come through one atomic writer: same permissions, no temp left."""
 
 from __future__ import annotations
 
@@ -14,6 +14,6 @@ from .conftest import session
 def test_run_files_share_one_writer(hw: HwConfig, tmp_path: Path) -> None:
     res = session(hw, tmp_path, balance_duration_s=0.3)
     files = sorted(p.name for p in res.run_dir.iterdir())
-    assert files == ["can.log", "summary.json", "telemetry.npz"]  # no temp file left
+    assert files == ["can.log", "config.yaml", "summary.json", "telemetry.npz"]  # no temp left
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in res.run_dir.iterdir()}
     assert set(modes.values()) == {RUN_FILE_MODE}, modes

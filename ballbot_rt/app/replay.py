@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import can
 import numpy as np
 import yaml
 
@@ -253,7 +254,9 @@ def load_recording(run_dir: str | Path, hw: str | Path | None = None) -> Recordi
     if r["interface"] == "socketcan":  # the controller's handle had kernel id filters
         filtered = frozenset(codec.schedule.controller_rx_ids(codec, cfg.can.nodes))
     rx, tx, starts = read_can_log(d / "can.log", codec, cfg, filtered)
-    if len(starts) - 1 != n:
+    # An internal error ends the run inside a cycle: its SYNC is logged, its row is not.
+    extra = 1 if summary["end"] == "internal_error" else 0
+    if not n <= len(starts) - 1 <= n + extra:
         raise _bad(
             d,
             f"can.log holds {len(starts) - 1} cycles, telemetry.npz {n}: truncated, or not "
@@ -417,8 +420,6 @@ class ReplayBus:
 
     def recv(self, timeout: float | None = None) -> Any:
         """The next frame this cycle received in the recording, else None."""
-        import can
-
         i = self._next
         if i >= self._stop:
             return None

@@ -197,3 +197,11 @@ def test_run_stopped_by_sigint_replays_identically(tmp_path) -> None:
     done = subprocess.run([*exe, "replay", str(run_dir)], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "identical" in done.stdout
+
+
+def test_help(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["replay", "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "RUN_DIR" in out and "--hw" in out and "--plot" in out and "Exit: 0" in out

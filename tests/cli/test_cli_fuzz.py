@@ -231,5 +231,7 @@ def test_plan_argv(sandbox) -> None:
         seen[code] += 1
 
     fuzz()
-    assert seen["started"] + seen[0] >= 100 and seen[2] >= 1000, seen
+    # Hypothesis also draws text from the string constants of the loaded code, so this
+    # split shifts whenever a module adds literals (observed 83–103 accepted of 2000).
+    assert seen["started"] + seen[0] >= 50 and seen[2] >= 1000, seen
     assert sorted(p.name for p in Path(sandbox["root"]).iterdir()) == ["file.txt", "logs"]

@@ -167,7 +167,8 @@ def argv_strategy(
     structured = st.tuples(
         st.sampled_from(commands), st.lists(st.one_of(pair, token.map(lambda t: [t])), max_size=8)
     ).map(lambda c: [c[0], *(t for p in c[1] for t in p)])
-    good = st.sampled_from(GOOD_PAIRS)  # valid values at and inside their bounds
+    # valid values at and inside their bounds, of the options this CLI has
+    good = st.sampled_from([p for p in GOOD_PAIRS if p[0] in options])
     near_valid = st.tuples(
         st.sampled_from(bases), st.lists(st.one_of(good, good, pair), max_size=3)
     ).map(lambda c: [*c[0], *(t for p in c[1] for t in p)])
@@ -231,7 +232,5 @@ def test_plan_argv(sandbox) -> None:
         seen[code] += 1
 
     fuzz()
-    # Hypothesis also draws text from the string constants of the loaded code, so this
-    # split shifts whenever a module adds literals (observed 83–103 accepted of 2000).
-    assert seen["started"] + seen[0] >= 50 and seen[2] >= 1000, seen
+    assert seen["started"] + seen[0] >= 100 and seen[2] >= 1000, seen
     assert sorted(p.name for p in Path(sandbox["root"]).iterdir()) == ["file.txt", "logs"]

@@ -49,6 +49,7 @@ def test_balance_lockstep_writes_a_run_dir_and_report_reads_it(capsys, tmp_path:
         "can.log",
         "summary.json",
         "config.yaml",
+        "run.mcap",
     }
     assert "completed" in out and str(run_dir) in out
     summary = json.loads((run_dir / "summary.json").read_text())

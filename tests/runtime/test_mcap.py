@@ -213,6 +213,7 @@ def test_no_mcap_writes_none(hw: HwConfig, tmp_path: Path) -> None:
     assert res.exit_code == 0
     assert sorted(p.name for p in res.run_dir.iterdir()) == [
         "can.log",
+        "config.yaml",
         "summary.json",
         "telemetry.npz",
     ]
@@ -232,6 +233,7 @@ def test_a_failed_mcap_write_leaves_nothing_and_is_reported(
     assert res.exit_code == 4
     assert sorted(p.name for p in res.run_dir.iterdir()) == [
         "can.log",
+        "config.yaml",
         "summary.json",
         "telemetry.npz",
     ]

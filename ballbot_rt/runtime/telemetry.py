@@ -65,6 +65,7 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
     "dyaw": ("f8", "rad/s, measured body yaw rate (gyro, body z)"),
     "current_cmd_yaw": ("f8", "A, current command of the yaw drive (0 without one)"),
     "drive_state_yaw": ("i1", "DriveState of the yaw drive (0 without one)"),
+    "rx_frames": ("i4", "frames the controller received this cycle (replay: which can.log frames)"),
 }
 
 

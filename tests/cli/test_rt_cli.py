@@ -48,6 +48,7 @@ def test_balance_lockstep_writes_a_run_dir_and_report_reads_it(capsys, tmp_path:
         "telemetry.npz",
         "can.log",
         "summary.json",
+        "config.yaml",
         "run.mcap",
     }
     assert "completed" in out and str(run_dir) in out

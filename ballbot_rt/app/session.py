@@ -64,6 +64,7 @@ from ..runtime.telemetry import (
     write_summary,
     write_telemetry,
 )
+from .replay import CONFIG_FILE, replay_section, write_run_config
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -564,6 +565,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
         )
         summary["can_log"] = log_error or "can.log"
         summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
         summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
         summary["live"] = live.stats() if live is not None else None
         summary["live_dropped"] = live.dropped if live is not None else None
@@ -589,6 +591,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
             write_summary(run_dir / "summary.json", summary)
         except OSError as exc:
             lost.append(f"summary.json not written ({_why(exc)})")
+        try:  # last: the run's own records come first on a full disk
+            write_run_config(run_dir, opts.cfg)
+        except OSError as exc:
+            lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
     finally:
         # The loop's handlers (a stop request, harmless now) stay until the records are
         # written: a signal must not interrupt the write-up.

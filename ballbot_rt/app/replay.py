@@ -216,6 +216,12 @@ def load_recording(run_dir: str | Path, hw: str | Path | None = None) -> Recordi
     run_cfg = load_robot_config(d / CONFIG_FILE)
     if _dbc_sha(run_cfg) != r["dbc_sha256"]:
         raise _bad(d, f"recorded with another DBC than {run_cfg.dbc_path} (sha256 differs)")
+    if run_cfg.drives.profile != "native":  # the drive frames are the profile's (§9)
+        raise _bad(
+            d,
+            f"recorded with drives.profile: {run_cfg.drives.profile}; replay compares the "
+            "native protocol's frames only",
+        )
     cfg = run_cfg if hw is None else load_robot_config(hw)
     if hw is not None:
         _check_same_protocol(run_cfg, cfg, r["dbc_sha256"], d)

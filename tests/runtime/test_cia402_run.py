@@ -228,3 +228,13 @@ def test_the_id_plan_collision_is_refused_naming_both(cocfg: HwConfig) -> None:
     cfg = tweak(cocfg, can={"ids": ids})
     with pytest.raises(ConfigError, match=r"drive x TPDO1.*0x1A1.*can.ids.IMU_RATES"):
         check_drive_ids(cfg)
+
+
+def test_replay_refuses_a_cia402_run_in_one_line(cocfg: HwConfig, tmp_path: Path) -> None:
+    from ballbot_rt.app.replay import load_recording
+    from ballbot_rt.errors import UsageError
+
+    res = session(cocfg, tmp_path, balance_duration_s=0.2)
+    assert res.exit_code == 0, res.summary["fault"]
+    with pytest.raises(UsageError, match=r"recorded with drives.profile: cia402"):
+        load_recording(res.run_dir)

@@ -21,12 +21,14 @@ After the schema: every number finite, cross-field limits, the worst-case bus lo
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
 import stat
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -241,18 +243,52 @@ MODEL_BOUNDS: dict[str, dict[str, float]] = {
 }
 
 
-def load_config(path: str | Path | None = None) -> HwConfig:
-    """Load and validate a hardware YAML file (default: ``hw_config/ballbot.yaml``)."""
+def load_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> HwConfig:
+    """Load and validate a hardware YAML file (default: ``hw_config/ballbot.yaml``).
+
+    ``overrides`` maps dotted keys (``sim.mass_scale``) to values that replace the file's
+    before validation (a campaign's axes, docs/DESIGN.md §10): the result is checked
+    exactly like a file that said so.
+    """
     p = Path(path) if path is not None else DEFAULT_HW_CONFIG
     src = str(p)
     text = _read_text(p, src)
     data = _parse_yaml(text, src)
     if not isinstance(data, dict):
         raise ConfigError(src, "", "expected a mapping of sections at the top level")
+    if overrides:
+        data = _apply_overrides(data, overrides, src)
     cfg = _build(HwConfig, data, src, "", skip={"source"})
     cfg = dataclasses.replace(cfg, source=str(p.resolve()))
     _cross_check(cfg)
     return cfg
+
+
+def read_yaml(path: str | Path) -> Any:
+    """A YAML file as plain data, refused like a hardware YAML (size, keys, depth, bombs)."""
+    p = Path(path)
+    return _parse_yaml(_read_text(p, str(p)), str(p))
+
+
+def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any], src: str) -> Any:
+    """A copy of ``data`` with each dotted key set; the schema then judges the result."""
+    out = copy.deepcopy(data)
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        if len(parts) < 2 or not all(parts):
+            raise ConfigError(src, dotted, "an override needs a dotted key like sim.mass_scale")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:  # a section the file leaves to its defaults: the schema decides
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(src, ".".join(parts[: i + 1]), "is not a section")
+            node = child
+        node[parts[-1]] = copy.deepcopy(value)
+    return out
 
 
 def _read_text(p: Path, src: str) -> str:

@@ -11,6 +11,7 @@ delay and the drive's current lag, stable). ``ballbot-plan`` and ``ballbot-rt`` 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +27,12 @@ from ..protocol.codec import Codec
 __all__ = ["check_bus_load", "check_closed_loop", "load_robot_config"]
 
 
-def load_robot_config(path: str | Path | None = None) -> HwConfig:
-    """Load a hardware YAML and check it against its DBC and its control laws."""
-    cfg = load_config(path)
+def load_robot_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> HwConfig:
+    """Load a hardware YAML (with dotted-key ``overrides``) and check it against its DBC
+    and its control laws."""
+    cfg = load_config(path, overrides)
     check_bus_load(cfg)
     check_closed_loop(cfg)
     return cfg

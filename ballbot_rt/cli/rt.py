@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 from .common import DEBUG_FLAG, ArgumentParser, join_negative_values, run_main
 
-SUBCOMMAND_MODULES = ("run_cmd", "sim_cmd")
+SUBCOMMAND_MODULES = ("run_cmd", "sim_cmd", "campaign_cmd")
 #: Value-taking options whose value may start with '-' (the type then refuses it with
 #: its bound instead of argparse saying "expected one argument").
 NUMBER_OPTIONS = frozenset(

@@ -24,7 +24,6 @@ import logging
 import math
 import os
 import shutil
-import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -71,7 +70,6 @@ MAX_AXES = 16
 MAX_AXIS_VALUES = 1000
 MAX_CASES = 256  # plans, fault cases, pushes: each list at most this long
 MAX_PHASE_S = 600.0  # settle_s, hold_s (as the CLI's --settle/--hold)
-MAX_WORKERS = 256
 KEEP_CHOICES = ("all", "failing", "none")
 RESULTS_JSONL = "results.jsonl"
 RESULT_SCHEMA = "ballbot-campaign-result/1"
@@ -247,7 +245,9 @@ def load_spec(path: str | Path) -> CampaignSpec:
 
     # Sizes first: refuse a matrix beyond the bound before any value is looked at.
     axes_data = data.get("axes", {}) or {}
-    axes_data = _keys(axes_data, list(axes_data) if isinstance(axes_data, dict) else [], src, "axes")
+    axes_data = _keys(
+        axes_data, list(axes_data) if isinstance(axes_data, dict) else [], src, "axes"
+    )
     if len(axes_data) > MAX_AXES:
         raise ConfigError(src, "axes", f"more than {MAX_AXES} axes")
     plans_data = _list(data.get("plans"), src, "plans")
@@ -636,10 +636,14 @@ def envelope(
     for key in spec.envelope_axes:
         values = dict(spec.axes)[key]
         others = [k for k in spec.envelope_axes if k != key]
-        nominal = {k: _value_text(_nearest(dict(spec.axes)[k], _nominal(base_cfg, k))) for k in others}
+        nominal = {
+            k: _value_text(_nearest(dict(spec.axes)[k], _nominal(base_cfg, k))) for k in others
+        }
         nom = _nominal(base_cfg, key)
 
-        def passing(select: Callable[[Mapping[str, str]], bool], key: str = key) -> list[Any]:
+        def passing(
+            select: Callable[[Mapping[str, str]], bool], key: str = key, values: Any = values
+        ) -> list[Any]:
             ok = []
             for v in values:
                 sel = [r for r in rows if r[key] == _value_text(v) and select(r)]
@@ -691,7 +695,9 @@ def report_png(spec: CampaignSpec, rows: Sequence[Mapping[str, str]]) -> bytes |
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError:
-        log.warning("no report figure: matplotlib is not installed (pip install 'ballbot_rt[plot]')")
+        log.warning(
+            "no report figure: matplotlib is not installed (pip install 'ballbot_rt[plot]')"
+        )
         return None
     import numpy as np
 
@@ -721,10 +727,12 @@ def report_png(spec: CampaignSpec, rows: Sequence[Mapping[str, str]]) -> bytes |
         (ax_final, "final_m", spec.criteria.final_error_m, "final position error"),
         (ax_track, "max_tracking_m", spec.criteria.max_tracking_m, "max tracking error"),
     ):
+        every = [float(r[col]) * 1e3 for r in rows if r[col]]
+        bins = np.linspace(0.0, max(every, default=1.0) or 1.0, 31)  # shared by both
         for outcome, colour in (("1", "tab:green"), ("0", "tab:red")):
             vals = [float(r[col]) * 1e3 for r in rows if r[col] and r["passed"] == outcome]
             if vals:
-                ax.hist(vals, bins=30, alpha=0.6, color=colour,
+                ax.hist(vals, bins=bins, alpha=0.6, color=colour,
                         label=("passed" if outcome == "1" else "failed") + f" ({len(vals)})")  # fmt: skip
         if bound is not None:
             ax.axvline(bound * 1e3, color="k", ls="--", lw=0.8, label="criterion")
@@ -733,6 +741,13 @@ def report_png(spec: CampaignSpec, rows: Sequence[Mapping[str, str]]) -> bytes |
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     return buf.getvalue()
+
+
+def check_keep(keep: str) -> str:
+    """``--keep``'s value, or UsageError."""
+    if keep not in KEEP_CHOICES:
+        raise UsageError(f"--keep: expected one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
+    return keep
 
 
 # --- the campaign ---------------------------------------------------------------------------
@@ -817,8 +832,7 @@ def run_campaign(
     progress: TextIO | None = None,
 ) -> CampaignResult:
     """Run (or resume) a campaign; returns its rows, envelope and where the files are."""
-    if keep not in KEEP_CHOICES:
-        raise UsageError(f"--keep: expected one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
+    check_keep(keep)
     t0 = time.perf_counter()
     out = Path(out_dir)
     jsonl = out / RESULTS_JSONL

@@ -22,7 +22,7 @@ from ..control.discrete import cascade_controller, closed_loop_matrix, discrete_
 from ..control.laws import ControlParams
 from ..errors import BallbotError, ConfigError
 from ..protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
-from ..protocol.codec import Codec
+from ..protocol.schedule import frame_lengths
 
 __all__ = ["check_bus_load", "check_closed_loop", "load_robot_config"]
 
@@ -56,6 +56,13 @@ def check_bus_load(cfg: HwConfig) -> None:
         key = None  # Codec.from_config names the problem
     cached = _DLC_CACHE.get(key) if key is not None else None
     if cached is None:
+        # The DLCs from the DBC's BO_ lines (no cantools, no python-can: ballbot-plan
+        # starts fast); anything unusual goes to the full codec, which names the problem.
+        # A run loads the full codec anyway and checks the whole DBC there.
+        cached = frame_lengths(path)
+    if cached is None:
+        from ..protocol.codec import Codec
+
         try:
             codec = Codec.from_config(cfg)
         except ConfigError:

@@ -33,10 +33,12 @@ Exit: 0 all passed, 1 internal error, 2 bad input, 3 some scenario failed.
 """
 
 
+#: Bound of --workers (a local pool larger than this is a typo).
+MAX_WORKERS = 256
+
+
 def add_parser(sub: Any) -> None:
     """Add the ``campaign`` subcommand to ``sub``."""
-    from ..app.campaign import KEEP_CHOICES, MAX_WORKERS
-
     p = sub.add_parser(
         "campaign",
         help="a scenario matrix of lockstep runs with pass/fail criteria, in parallel",
@@ -61,9 +63,9 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument(
         "--keep",
-        choices=KEEP_CHOICES,
         default="failing",
-        help="which scenarios' run dirs to keep (default failing)",
+        metavar="all|failing|none",
+        help="which scenarios' run dirs to keep (default failing; checked by the campaign)",
     )
     p.add_argument(
         "--resume", action="store_true", help="continue an interrupted campaign in --out"
@@ -74,11 +76,12 @@ def add_parser(sub: Any) -> None:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     """``ballbot-rt campaign``: run the matrix; 0 all passed, 3 some failed."""
-    from ..app.campaign import format_result, load_spec, run_campaign
+    from ..app.campaign import check_keep, format_result, load_spec, run_campaign
     from .common import check_log_dir
 
     if args.dask and args.workers:
         raise UsageError("--workers is for local workers: with --dask the cluster decides")
+    check_keep(args.keep)
     spec = load_spec(args.spec)
     out = check_log_dir(args.out or os.path.join("runs", f"campaign-{spec.name}"), "--out")
     workers = args.workers or os.cpu_count() or 1

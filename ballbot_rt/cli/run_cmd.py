@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..app.robot import load_robot_config
 from ..errors import UsageError
 from .common import (
     EXIT_FAULT,
@@ -264,6 +263,7 @@ def cmd_balance(args: argparse.Namespace) -> int:
 
 
 def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
+    from ..app.robot import load_robot_config  # (imports load when a command runs)
     from ..app.session import SessionOptions, run_session, split_faults
     from ..planner.planfile import load_plan
     from ..runtime import rtsetup
@@ -394,6 +394,7 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     """``ballbot-rt check``: listen to the bus, print the report; exit 0 if OK, else 3."""
     from ..app.check import check_bus, format_check
+    from ..app.robot import load_robot_config  # (imports load when a command runs)
 
     cfg = load_robot_config(args.hw)
     if args.sim and (args.interface or args.channel):

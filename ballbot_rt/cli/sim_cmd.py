@@ -16,11 +16,12 @@ import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..app.robot import load_robot_config
-from ..config import HwConfig
 from .common import EXIT_OK, bounded_float, parse_seed
+
+if TYPE_CHECKING:  # the command's own imports load when it runs (--help stays light)
+    from ..config import HwConfig
 
 SIM_EPILOG = """\
 faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC,
@@ -152,6 +153,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
+    from ..app.robot import load_robot_config
     from ..protocol.bus import id_filters, open_bus
     from ..protocol.codec import Codec
     from ..sim.faults import check_fault_targets, faults_from_config, parse_fault

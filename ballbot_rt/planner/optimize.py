@@ -35,8 +35,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.integrate import solve_ivp
-from scipy.optimize import brentq, minimize, minimize_scalar
 
 from ..config import HwConfig, Limits, config_to_dict
 from ..errors import PlanError
@@ -481,13 +479,94 @@ def _optimal_duration(ex: ExactSegment, cost: Callable[[float], float], weights:
     if C <= 0.0:
         raise PlanError("goal equals start: nothing to plan")
     T_star = (3.0 * weights.w4 * C / weights.w3) ** 0.25
-    res = minimize_scalar(
+    x = minimize_bounded(
         lambda lt: cost(math.exp(lt)),
-        bounds=(math.log(T_star / 2.0), math.log(T_star * 2.0)),
-        method="bounded",
-        options={"xatol": 1e-5},
+        math.log(T_star / 2.0),
+        math.log(T_star * 2.0),
+        xatol=1e-5,
     )
-    return math.exp(float(res.x))
+    return math.exp(x)
+
+
+def minimize_bounded(
+    f: Callable[[float], float], lo: float, hi: float, *, xatol: float = 1e-5, maxiter: int = 500
+) -> float:
+    """Bounded Brent minimisation of ``f`` on [lo, hi]: the argument of the minimum.
+
+    Step for step scipy's ``minimize_scalar(method="bounded")`` (``fminbound``, Brent's
+    golden-section/parabolic search; scipy/optimize/_optimize.py, BSD licence), in plain
+    floats so the exact planner starts without importing scipy.optimize (README
+    "Start-up"); tests/planner/test_minimize_bounded.py holds them equal bit for bit.
+    """
+    sqrt_eps = math.sqrt(2.2e-16)
+    golden_mean = 0.5 * (3.0 - math.sqrt(5.0))
+    a, b = lo, hi
+    fulc = a + golden_mean * (b - a)
+    nfc, xf = fulc, fulc
+    rat = e = 0.0
+    x = xf
+    fx = f(x)
+    num = 1
+    ffulc = fnfc = fx
+    xm = 0.5 * (a + b)
+    tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+    tol2 = 2.0 * tol1
+    while abs(xf - xm) > (tol2 - 0.5 * (b - a)):
+        golden = True
+        if abs(e) > tol1:  # try a parabolic fit
+            golden = False
+            r = (xf - nfc) * (fx - ffulc)
+            q = (xf - fulc) * (fx - fnfc)
+            p = (xf - fulc) * q - (xf - nfc) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r = e
+            e = rat
+            if abs(p) < abs(0.5 * q * r) and p > q * (a - xf) and p < q * (b - xf):
+                rat = (p + 0.0) / q
+                x = xf + rat
+                if (x - a) < tol2 or (b - x) < tol2:
+                    rat = tol1 * (_sign(xm - xf) + (1.0 if xm - xf == 0 else 0.0))
+            else:
+                golden = True
+        if golden:
+            e = (a - xf) if xf >= xm else (b - xf)
+            rat = golden_mean * e
+        si = _sign(rat) + (1.0 if rat == 0 else 0.0)
+        x = xf + si * max(abs(rat), tol1)
+        fu = f(x)
+        num += 1
+        if fu <= fx:
+            if x >= xf:
+                a = xf
+            else:
+                b = xf
+            fulc, ffulc = nfc, fnfc
+            nfc, fnfc = xf, fx
+            xf, fx = x, fu
+        else:
+            if x < xf:
+                a = x
+            else:
+                b = x
+            if fu <= fnfc or nfc == xf:
+                fulc, ffulc = nfc, fnfc
+                nfc, fnfc = x, fu
+            elif fu <= ffulc or fulc == xf or fulc == nfc:  # noqa: SIM109 - as scipy (NaN)
+                fulc, ffulc = x, fu
+        xm = 0.5 * (a + b)
+        tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if num >= maxiter:
+            break
+    return float(xf)
+
+
+def _sign(v: float) -> float:
+    """numpy's sign for a float: −1, 0 or +1 (NaN stays NaN)."""
+    return 1.0 if v > 0 else -1.0 if v < 0 else (0.0 if v == 0 else v)
 
 
 def _respect_limits(ex: ExactSegment, T: float, limits: Limits) -> float:
@@ -509,6 +588,8 @@ def _respect_limits(ex: ExactSegment, T: float, limits: Limits) -> float:
             break
     else:
         raise PlanError("no duration meets the limits (check limits in the hardware config)")
+    from scipy.optimize import brentq  # only when the limits lengthen t_f
+
     return float(brentq(excess, T, T_hi, xtol=1e-4)) + 1e-4
 
 
@@ -556,6 +637,8 @@ def nm_objective(
         Eq12(T, math.radians(x[0]), math.radians(x[1])),
         Eq12(T, math.radians(x[2]), math.radians(x[3])),
     )
+    from scipy.integrate import solve_ivp  # the paper's method only: ode45's RK45
+
     sol = solve_ivp(
         _nm_rhs(p, tr, weights.w3, weights.w4),
         (0.0, T),
@@ -626,6 +709,8 @@ def plan_static_nelder_mead(
             progress(it[0], j, res)
 
     n = len(free)
+    from scipy.optimize import minimize  # the paper's method only: fminsearch
+
     res = minimize(
         f,
         full0[free],

@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ..config import HwConfig
 from ..errors import PlanError
@@ -145,6 +144,8 @@ def plan_waypoints(
     for j in range(n_seg):
         d = math.dist(points[j], points[j + 1])
         z0[j] = math.log(max(1.0, T_PER_SQRT_M * math.sqrt(max(d, 1e-3))))
+    from scipy.optimize import minimize  # SLSQP over the segment durations (not for static)
+
     res = minimize(
         lambda z: evaluate(z)[0],
         z0,

@@ -17,8 +17,10 @@ round) is a start-up error, not a silently different robot.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import ConfigError
@@ -71,6 +73,44 @@ MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
     "drive_y": ("Position", "Velocity"),
 }
 COMMAND_MESSAGES: tuple[str, str] = (ROLE_NAMES["drive_x_cmd"], ROLE_NAMES["drive_y_cmd"])
+#: The cyclic answers to each SYNC, in frame-id order (checked against the DBC).
+ANSWER_MESSAGES: tuple[str, ...] = tuple(
+    ROLE_NAMES[r] for r in ("imu_angles", "imu_rates", "drive_x_status", "drive_y_status")
+)
+#: :attr:`Schedule.per_cycle` of every DBC that :meth:`Schedule.from_codec` accepts.
+PER_CYCLE_MESSAGES: tuple[str, ...] = (ROLE_NAMES["sync"], *ANSWER_MESSAGES, *COMMAND_MESSAGES)
+MAX_DBC_BYTES = 1 << 20  # frame_lengths reads no more (ballbot.dbc is ~15 KB)
+_BO_LINE = re.compile(r"^BO_\s+(\d+)\s+(\w+)\s*:\s*(\d+)\s+(\w+)", re.MULTILINE)
+
+
+def frame_lengths(path: Path) -> tuple[tuple[int, ...], int] | None:
+    """(DLCs of :data:`PER_CYCLE_MESSAGES`, the longest heartbeat DLC) from the DBC's
+    ``BO_`` lines alone, or None when the file is not plainly such a DBC.
+
+    The bus-load check of the config loader needs only these; reading them without
+    cantools keeps ``ballbot-plan`` from importing cantools and python-can (README
+    "Start-up"). None sends the caller to the full codec, which names the problem.
+    """
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_DBC_BYTES + 1)
+        text = raw.decode("utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
+    if len(raw) > MAX_DBC_BYTES:
+        return None
+    dlcs: dict[str, int] = {}
+    heartbeats: list[int] = []
+    for _frame_id, name, dlc_text, sender in _BO_LINE.findall(text):
+        dlc = int(dlc_text)
+        if name in dlcs or not 0 <= dlc <= 8:
+            return None
+        dlcs[name] = dlc
+        if name == heartbeat_message(_node(sender)):
+            heartbeats.append(dlc)
+    if not heartbeats or any(n not in dlcs for n in PER_CYCLE_MESSAGES):
+        return None
+    return tuple(dlcs[n] for n in PER_CYCLE_MESSAGES), max(heartbeats)
 
 
 def cycle_counter(cycle: int) -> int:
@@ -149,9 +189,7 @@ class Schedule:
                     f"{period_ms} ms nor a heartbeat"
                 )
         answer_names = tuple(m.name for m in answers)
-        expected = tuple(
-            ROLE_NAMES[r] for r in ("imu_angles", "imu_rates", "drive_x_status", "drive_y_status")
-        )
+        expected = ANSWER_MESSAGES
         if answer_names != expected:
             raise bad(f"cyclic answers are {list(answer_names)}, the controller reads {expected}")
         command_names = tuple(m.name for m in commands)

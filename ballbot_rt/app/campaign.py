@@ -382,6 +382,14 @@ def scenarios(spec: CampaignSpec, plan_files: Mapping[str, Path]) -> list[Scenar
         sid = scenario_id(plan_sha[plan.label], hw_sha, spec, overrides, specs)
         expect = push.expect or fault.expect or spec.criteria.expect
         out.append(Scenario(index, sid, plan.label, tuple(overrides), fault, push, expect))
+    seen: dict[str, Scenario] = {}
+    for sc in out:
+        if sc.id in seen:  # two cells that are the same run (e.g. a fault listed twice)
+            first = seen[sc.id]
+            raise ConfigError(
+                spec.source, "", f"scenarios {first.index} and {sc.index} are the same run"
+            )
+        seen[sc.id] = sc
     return out
 
 
@@ -454,10 +462,12 @@ def run_scenario(task: Mapping[str, Any]) -> dict[str, Any]:
         )
     except BallbotError as exc:  # e.g. a combination of overrides the loader refuses
         record["detail"] = str(exc)
+    except Exception as exc:  # a bug: recorded (and failed), the campaign goes on
+        record["detail"] = f"internal error: {type(exc).__name__}: {exc}"
     else:
         s = res.summary
         if s["end"] not in ("completed", "fault"):  # a stop request is not a result
-            raise RuntimeError(f"scenario {task['id']} ended by {s['end']}")
+            raise KeyboardInterrupt(f"scenario {task['id']} ended by {s['end']}")
         record["outcome"] = "reached" if s["end"] == "completed" else "fault"
         record["final_m"] = _finite(s["final_position_error_m"])
         record["max_tracking_m"] = _finite(s["max_tracking_error_m"])

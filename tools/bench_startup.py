@@ -10,13 +10,15 @@
 
 ``--repo`` times another checkout's package (e.g. the code before a change) with this
 interpreter: its directory goes first on ``sys.path``. The machine is shared: read the
-median, and compare before/after back to back.
+median, compare before/after back to back; the children's CPU time (user + system; for
+``run --sim`` the whole process to its exit) depends less on the load than wall time.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -25,6 +27,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+_CPU: list[float] = []  # CPU time of each child, appended by the timers
 
 # Every child starts with this: with --repo the other checkout's package wins over the
 # editable install of this one (whose import hook would otherwise be found first).
@@ -67,7 +70,14 @@ def _env(repo: Path) -> dict[str, str]:
     return env
 
 
+def _cpu_s() -> float:
+    """User + system CPU time [s] of the finished children so far."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _time_exit(module: str, argv: list[str], repo: Path) -> float:
+    cpu0 = _cpu_s()
     t0 = time.perf_counter()
     subprocess.run(
         [sys.executable, "-c", _MAIN.format(module=module), *argv],
@@ -76,10 +86,12 @@ def _time_exit(module: str, argv: list[str], repo: Path) -> float:
         check=True,
         capture_output=True,
     )
+    _CPU.append(_cpu_s() - cpu0)
     return time.perf_counter() - t0
 
 
 def _time_first_cycle(argv: list[str], repo: Path) -> float:
+    cpu0 = _cpu_s()
     t0 = time.time()
     out = subprocess.run(
         [sys.executable, "-c", _FIRST_CYCLE, *argv],
@@ -89,6 +101,7 @@ def _time_first_cycle(argv: list[str], repo: Path) -> float:
         text=True,
         check=False,
     )
+    _CPU.append(_cpu_s() - cpu0)  # the whole process (to its exit), an upper bound
     for line in out.stderr.splitlines():
         if line.startswith("FIRST_CYCLE "):
             return float(line.split()[1]) - t0
@@ -124,10 +137,12 @@ def main() -> int:
         }
         print(f"package: {repo} · {args.runs} runs each · load {os.getloadavg()[0]:.2f}")
         for name, fn in cases.items():
+            _CPU.clear()
             times = [fn() for _ in range(args.runs)]
             print(
                 f"  {name:<40} median {statistics.median(times):.3f} s "
-                f"(min {min(times):.3f}, max {max(times):.3f})"
+                f"(min {min(times):.3f}, max {max(times):.3f}); "
+                f"CPU median {statistics.median(_CPU):.3f} s"
             )
     return 0
 

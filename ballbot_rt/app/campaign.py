@@ -503,14 +503,18 @@ def _local(tasks: Sequence[Mapping[str, Any]], workers: int) -> Iterator[dict[st
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_worker_init,
     )
+    finished = False
     try:
         futures = [ex.submit(run_scenario, t) for t in tasks]
         for f in as_completed(futures):
             yield f.result()
+        finished = True
     finally:
+        if finished:
+            ex.shutdown(wait=True)
         # On an interrupt: drop the queued scenarios and end the running ones now (their
         # results were not recorded, so --resume runs them again).
-        processes = list(getattr(ex, "_processes", {}).values())
+        processes = [] if finished else list(getattr(ex, "_processes", {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             with contextlib.suppress(Exception):
@@ -524,7 +528,7 @@ def _dask(tasks: Sequence[Mapping[str, Any]], address: str) -> Iterator[dict[str
     except ImportError:
         raise UsageError("--dask needs the distributed package: pip install distributed") from None
     try:
-        client = Client(address, timeout=30, set_as_default=False)
+        client = Client(address, timeout=30)  # the default client: as_completed uses it
     except (OSError, TimeoutError, ValueError) as exc:
         raise UsageError(f"--dask {address}: cannot connect ({exc})") from None
     futures = []

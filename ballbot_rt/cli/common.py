@@ -43,6 +43,7 @@ __all__ = [
     "check_out_path",
     "defer_signals",
     "join_negative_values",
+    "load_robot_config",
     "parse_seed",
     "parse_xy",
     "phase",
@@ -329,6 +330,13 @@ def parse_xy(text: str, what: str = "X,Y", max_abs: float = math.inf) -> tuple[f
             f"expected {what} with every |value| ≤ {max_abs:g}, got {text!r}"
         )
     return values
+
+
+def load_robot_config(path: str | None) -> Any:
+    """app.robot.load_robot_config, imported when a command runs (``--help`` stays light)."""
+    from ..app.robot import load_robot_config as load
+
+    return load(path)
 
 
 # --- run names and the log directory ----------------------------------------------------

@@ -32,6 +32,7 @@ from .common import (
     check_log_dir,
     check_out_path,
     defer_signals,
+    load_robot_config,
     parse_seed,
     phase,
     run_name,
@@ -263,7 +264,6 @@ def cmd_balance(args: argparse.Namespace) -> int:
 
 
 def _run_or_balance(args: argparse.Namespace, *, mode: str) -> int:
-    from ..app.robot import load_robot_config  # (imports load when a command runs)
     from ..app.session import SessionOptions, run_session, split_faults
     from ..planner.planfile import load_plan
     from ..runtime import rtsetup
@@ -394,7 +394,6 @@ def format_summary(s: dict[str, Any], run_dir: Path | str) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     """``ballbot-rt check``: listen to the bus, print the report; exit 0 if OK, else 3."""
     from ..app.check import check_bus, format_check
-    from ..app.robot import load_robot_config  # (imports load when a command runs)
 
     cfg = load_robot_config(args.hw)
     if args.sim and (args.interface or args.channel):

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
-from .common import EXIT_OK, bounded_float, parse_seed
+from .common import EXIT_OK, bounded_float, load_robot_config, parse_seed
 
 if TYPE_CHECKING:  # the command's own imports load when it runs (--help stays light)
     from ..config import HwConfig
@@ -153,7 +153,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace, stop: threading.Event) -> int:
-    from ..app.robot import load_robot_config
     from ..protocol.bus import id_filters, open_bus
     from ..protocol.codec import Codec
     from ..sim.faults import check_fault_targets, faults_from_config, parse_fault

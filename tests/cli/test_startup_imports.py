@@ -79,7 +79,9 @@ def test_frame_lengths_defer_an_unusual_dbc_to_the_codec(tmp_path: Path, hw) -> 
     assert frame_lengths(broken) is None
     assert frame_lengths(tmp_path / "missing.dbc") is None
     # … and the config loader still refuses it with the codec's own line
-    yaml_text = Path(hw.source).read_text(encoding="utf-8").replace("dbc: ballbot.dbc", "dbc: b.dbc")
+    yaml_text = (
+        Path(hw.source).read_text(encoding="utf-8").replace("dbc: ballbot.dbc", "dbc: b.dbc")
+    )
     (tmp_path / "hw.yaml").write_text(yaml_text, encoding="utf-8")
     cfg = load_config(tmp_path / "hw.yaml")
     with pytest.raises(BallbotError, match="IMU_ANGLES"):

@@ -9,6 +9,7 @@ traceback only with ``--debug``), 2 bad input (``error: …``, nothing written),
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import os
@@ -21,9 +22,12 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import EXIT_RECORDS_INCOMPLETE, BallbotError, UsageError
+
+if TYPE_CHECKING:
+    from ..config import HwConfig
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -37,6 +41,7 @@ __all__ = [
     "EXIT_USAGE",
     "ArgumentParser",
     "StartupInterrupted",
+    "add_plant_option",
     "bounded_float",
     "bounded_int",
     "check_log_dir",
@@ -50,6 +55,7 @@ __all__ = [
     "run_main",
     "run_name",
     "safe_run_name",
+    "with_plant",
 ]
 
 DEBUG_FLAG = "--debug"
@@ -303,6 +309,34 @@ def bounded_int(lo: int, hi: int, *, what: str = "an integer") -> Callable[[str]
     return parse
 
 
+MAX_PORT = 65535
+
+
+def parse_live(text: str) -> tuple[str | None, int]:
+    """argparse type of ``--live [ADDR:]PORT``: (address or None, port 0..65535; 0: any free)."""
+    host, sep, port_text = text.strip().rpartition(":")
+    if len(text) > 300:
+        raise argparse.ArgumentTypeError(f"expected [ADDR:]PORT, got {text[:80]!r}…")
+    host = host.strip("[]") if sep else ""
+    try:
+        port = int(port_text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected [ADDR:]PORT, got {text!r}") from None
+    if not 0 <= port <= MAX_PORT:
+        raise argparse.ArgumentTypeError(f"expected a port 0..{MAX_PORT}, got {text!r}")
+    if sep and not host:
+        raise argparse.ArgumentTypeError(f"expected ADDR:PORT, got {text!r}")
+    return (host or None), port
+
+
+def parse_host(text: str) -> str:
+    """argparse type of ``--live-host``: an address or host name (1–253 characters, no spaces)."""
+    t = text.strip().strip("[]")
+    if not 0 < len(t) <= 253 or any(ch.isspace() or ord(ch) < 32 for ch in t) or "/" in t:
+        raise argparse.ArgumentTypeError(f"expected an address or host name, got {text[:80]!r}")
+    return t
+
+
 def parse_seed(text: str) -> int:
     """argparse type: a simulator seed, 0 ≤ N < 2**32."""
     try:
@@ -405,3 +439,32 @@ def check_out_path(path: str, option: str) -> Path:
     except ValueError as exc:  # e.g. an embedded NUL
         raise UsageError(f"{option} {path!r}: {exc}") from None
     return p
+
+
+def _plant_name(text: str) -> str:
+    """argparse type of ``--plant``: one of config.PLANT_BACKENDS (imported only then)."""
+    from ..config import PLANT_BACKENDS
+
+    if text not in PLANT_BACKENDS:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {text[:80]!r} (choose from {', '.join(PLANT_BACKENDS)})"
+        )
+    return text
+
+
+def add_plant_option(p: argparse.ArgumentParser) -> None:
+    """``--plant planar|mujoco``: the simulator's plant backend, overriding ``sim.plant``."""
+    p.add_argument(
+        "--plant",
+        type=_plant_name,
+        metavar="planar|mujoco",
+        help="simulator plant: planar (Eq. 1 per plane) or mujoco (3-D rigid bodies, "
+        "docs/DESIGN.md §8) (default sim.plant)",
+    )
+
+
+def with_plant(cfg: HwConfig, plant: str | None) -> HwConfig:
+    """``cfg`` with ``sim.plant`` = ``plant`` (unchanged when ``plant`` is None)."""
+    if plant is None or plant == cfg.sim.plant:
+        return cfg
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, plant=plant))

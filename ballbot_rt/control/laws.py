@@ -13,8 +13,10 @@ ball angle θ (encoder, *relative to the body*) and rate θ̇, and the plan's φ
    body *back* (model.linearize), so a body leaning forward of φ_d (e < 0) needs τ > 0.
    τ_ff is the plan's Eq. 14 torque, used only when ``feedforward`` is on.
 3. Coulomb friction compensation (optional, ``friction_comp_nm`` = D̂_c > 0): τ += D̂_c σ with
-   σ = w sgn(θ̇) + (1 − w) sat(τ_fb/τ_s), w = min(|θ̇|/v_s, 1), τ_fb the previous cycle's
-   feedback torque. Rolling, it cancels the D_c sgn(θ̇) term of Eq. 5; near rest the
+   σ = w sgn(θ̇) + (1 − w) sat(τ̄_fb/τ_s), w = min(|θ̇|/v_s, 1), τ̄_fb the previous cycle's
+   feedback torque low-passed at ``friction_comp_filter_hz`` (first order; 0 = unfiltered).
+   The filter keeps it quiet at rest (docs/DESIGN.md §3.5): raw, the IMU noise in τ_fb came
+   out × D̂_c/τ_s as motor current. Rolling, it cancels the D_c sgn(θ̇) term of Eq. 5; near rest the
    joint sticks (a dead band of ±D_c ≈ ±0.72° of gravity torque) and the compensation
    pushes in the direction the feedback asks for, so the balancing loop does not have to
    fall through the dead band first — without it the ball hunts in stick–slip cycles of
@@ -73,6 +75,7 @@ class ControlParams:
     friction_comp_speed_radps: float = 0.05  # v_s: above it the compensation is sgn(θ̇)
     # mutate: equivalent — from_config sets it; unused with the default friction_comp_nm = 0
     friction_comp_torque_nm: float = 1.0  # τ_s: near rest, ramp of sat(τ_fb/τ_s)
+    friction_comp_filter_hz: float = 0.0  # near rest: τ_fb low-passed at this cutoff, 0 = raw
 
     def __post_init__(self) -> None:
         for name in (
@@ -88,10 +91,10 @@ class ControlParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ControlParams.{name} must be positive and finite, got {value!r}")
-        if not (math.isfinite(self.friction_comp_nm) and self.friction_comp_nm >= 0.0):
-            raise ValueError(
-                f"ControlParams.friction_comp_nm must be ≥ 0, got {self.friction_comp_nm!r}"
-            )
+        for name in ("friction_comp_nm", "friction_comp_filter_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"ControlParams.{name} must be ≥ 0, got {value!r}")
 
     @property
     def dt_s(self) -> float:
@@ -126,6 +129,7 @@ class ControlParams:
             friction_comp_nm=c.friction_comp_nm,
             friction_comp_speed_radps=c.friction_comp_speed_radps,
             friction_comp_torque_nm=c.friction_comp_torque_nm,
+            friction_comp_filter_hz=c.friction_comp_filter_hz,
         )
 
     def with_gains(self, balance: PidGains, tracking: PidGains) -> ControlParams:
@@ -138,12 +142,13 @@ class PlaneController:
 
     Readable after each ``update`` (telemetry): ``phi_c``, ``phi_d``, ``tau_nm`` (total
     commanded), ``tau_ff_nm`` (feedforward used), ``tau_fc_nm`` (friction compensation),
-    ``tau_fb_nm`` (feedback part), ``current_a``, ``saturated`` (current or slew limit active
+    ``tau_fb_nm`` (feedback part), ``tau_fb_lp_nm`` (it low-passed, for the compensation), ``current_a``, ``saturated`` (current or slew limit active
     this cycle), ``phi_c_saturated``, ``valid``.
     """
 
     __slots__ = (
         "_di_max_a",
+        "_fc_alpha",
         "_fc_nm",
         "_ff",
         "_inv_fc_speed",
@@ -160,6 +165,7 @@ class PlaneController:
         "phi_c_saturated",
         "phi_d",
         "saturated",
+        "tau_fb_lp_nm",
         "tau_fb_nm",
         "tau_fc_nm",
         "tau_ff_nm",
@@ -168,6 +174,7 @@ class PlaneController:
     )
 
     def __init__(self, params: ControlParams) -> None:
+        # mutate: equivalent — kept for callers; nothing in the package reads it
         self.params = params
         dt = params.dt_s
         self.outer = Pid(params.tracking, dt, output_limit=params.phi_c_limit_rad)
@@ -182,6 +189,8 @@ class PlaneController:
         self._fc_nm = params.friction_comp_nm
         self._inv_fc_speed = 1.0 / params.friction_comp_speed_radps
         self._inv_fc_torque = 1.0 / params.friction_comp_torque_nm
+        f_hz = params.friction_comp_filter_hz
+        self._fc_alpha = 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 1.0
         self.reset()
 
     def reset(self, current_a: float = 0.0) -> None:
@@ -202,6 +211,7 @@ class PlaneController:
         self.tau_ff_nm = 0.0
         self.tau_fc_nm = 0.0
         self.tau_fb_nm = 0.0
+        self.tau_fb_lp_nm = 0.0
         self.saturated = False
         self.phi_c_saturated = False
         self.valid = True
@@ -228,8 +238,10 @@ class PlaneController:
             self.valid = False
             return prev
         tau_ff_used = tau_ff if self._ff else 0.0
-        # Friction compensation (module docstring, item 3), from last cycle's feedback torque.
+        # Friction compensation (module docstring, item 3), from last cycle's feedback torque
+        # (near rest low-passed: tau_fb_lp_nm, updated at the end of the cycle).
         tau_fc = 0.0
+        # mutate: equivalent[> → >=] — with D̂_c = 0 the branch gives 0·σ (σ ∈ [−1, 1]) = 0 too
         if self._fc_nm > 0.0 and not (self._ff and dtheta_p != 0.0):
             w = abs(dtheta) * self._inv_fc_speed
             # mutate: equivalent[> → >=] — at θ̇ = 0, w = 0: the sign has weight 0
@@ -238,9 +250,10 @@ class PlaneController:
             if w >= 1.0:
                 sigma = sgn_v
             else:
-                s_tau = self.tau_fb_nm * self._inv_fc_torque
+                s_tau = self.tau_fb_lp_nm * self._inv_fc_torque
                 # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
                 s_tau = 1.0 if s_tau > 1.0 else (-1.0 if s_tau < -1.0 else s_tau)
+                # mutate: equivalent[* → /] — sgn_v is ±1.0: w / ±1 = w · ±1 exactly
                 sigma = w * sgn_v + (1.0 - w) * s_tau
             tau_fc = self._fc_nm * sigma
         tau_off = tau_ff_used + tau_fc
@@ -292,6 +305,11 @@ class PlaneController:
         self.tau_ff_nm = tau_ff_used
         self.tau_fc_nm = tau_fc
         self.tau_fb_nm = -u
+        # τ̄_fb for the next cycle's compensation (one float of state: no allocation).
+        a = self._fc_alpha
+        # mutate: equivalent[1.0 → 2.0] — a = 1 (no filter) then takes τ̄ + 1·(τ_fb − τ̄) = τ_fb
+        # (to rounding); the branch only keeps the unfiltered law bit-identical
+        self.tau_fb_lp_nm = -u if a == 1.0 else self.tau_fb_lp_nm + a * (-u - self.tau_fb_lp_nm)
         self.tau_nm = current * kt
         self.current_a = current
         self.saturated = self.inner.saturated

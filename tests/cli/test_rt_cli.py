@@ -44,7 +44,12 @@ def test_balance_lockstep_writes_a_run_dir_and_report_reads_it(capsys, tmp_path:
     )
     assert code == 0, err
     (run_dir,) = tmp_path.iterdir()
-    assert {p.name for p in run_dir.iterdir()} == {"telemetry.npz", "can.log", "summary.json"}
+    assert {p.name for p in run_dir.iterdir()} == {
+        "telemetry.npz",
+        "can.log",
+        "summary.json",
+        "run.mcap",
+    }
     assert "completed" in out and str(run_dir) in out
     summary = json.loads((run_dir / "summary.json").read_text())
     with np.load(run_dir / "telemetry.npz", allow_pickle=False) as z:
@@ -103,6 +108,8 @@ def _write_plan(plan: Plan, path: Path, **meta_changes) -> Path:
         (["run", "--plan", str(PLAN), "--sim", "--fault", "stall@1:us=3"], "stall"),
         (["run", "--plan", str(PLAN), "--fault", "drop@1"], "add --sim"),
         (["run", "--plan", str(PLAN), "--sim", "--channel", "can0"], "--sim uses"),
+        (["run", "--plan", str(PLAN), "--plant", "mujoco"], "use it with --sim"),
+        (["run", "--plan", str(PLAN), "--sim", "--plant", "ode"], "--plant"),
         (["run", "--plan", str(PLAN), "--hw", "missing.yaml", "--sim"], "missing.yaml"),
         (["balance", "--duration", "0", "--sim"], "--duration"),
         (["report", "/nonexistent/run"], "not a run directory"),

@@ -48,6 +48,7 @@ __all__ = [
     "check_out_path",
     "defer_signals",
     "join_negative_values",
+    "load_robot_config",
     "parse_seed",
     "parse_xy",
     "phase",
@@ -365,6 +366,13 @@ def parse_xy(text: str, what: str = "X,Y", max_abs: float = math.inf) -> tuple[f
     return values
 
 
+def load_robot_config(path: str | None) -> Any:
+    """app.robot.load_robot_config, imported when a command runs (``--help`` stays light)."""
+    from ..app.robot import load_robot_config as load
+
+    return load(path)
+
+
 # --- run names and the log directory ----------------------------------------------------
 
 
@@ -433,13 +441,23 @@ def check_out_path(path: str, option: str) -> Path:
     return p
 
 
-def add_plant_option(p: argparse.ArgumentParser) -> None:
-    """``--plant planar|mujoco``: the simulator's plant backend, overriding ``sim.plant``."""
+def _plant_name(text: str) -> str:
+    """argparse type of ``--plant``: one of config.PLANT_BACKENDS (imported only then)."""
     from ..config import PLANT_BACKENDS
 
+    if text not in PLANT_BACKENDS:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {text[:80]!r} (choose from {', '.join(PLANT_BACKENDS)})"
+        )
+    return text
+
+
+def add_plant_option(p: argparse.ArgumentParser) -> None:
+    """``--plant planar|mujoco``: the simulator's plant backend, overriding ``sim.plant``."""
     p.add_argument(
         "--plant",
-        choices=PLANT_BACKENDS,
+        type=_plant_name,
+        metavar="planar|mujoco",
         help="simulator plant: planar (Eq. 1 per plane) or mujoco (3-D rigid bodies, "
         "docs/DESIGN.md §8) (default sim.plant)",
     )

@@ -17,11 +17,19 @@ import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..app.robot import load_robot_config
-from ..config import HwConfig
-from .common import EXIT_OK, add_plant_option, bounded_float, parse_seed, with_plant
+from .common import (
+    EXIT_OK,
+    add_plant_option,
+    bounded_float,
+    load_robot_config,
+    parse_seed,
+    with_plant,
+)
+
+if TYPE_CHECKING:  # the command's own imports load when it runs (--help stays light)
+    from ..config import HwConfig
 
 SIM_EPILOG = """\
 faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first SYNC,

@@ -55,7 +55,9 @@ def _check_valid(f: fl.Fault) -> None:
         assert 0 < a["ms"] <= fl.MAX_LATENCY_MS
     if f.kind == "spoof" and "current" in a:
         assert abs(a["current"]) <= fl.MAX_SPOOF_CURRENT_A
-    if "rate" in a:
+    if f.kind == "spin":  # a yaw rate [rad/s], signed
+        assert abs(a["rate"]) <= fl.MAX_SPIN_RATE_RADPS
+    elif "rate" in a:  # a probability
         assert 0.0 <= a["rate"] <= 1.0
     for key, hi in (("cycles", 1000), ("count", 1000), ("dlc", 8), ("lag", 15), ("id", 0x7FF)):
         if key in a:

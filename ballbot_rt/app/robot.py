@@ -11,6 +11,7 @@ SYNC → command delay ``sim.command_delay_s`` and the drive's current lag, stab
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,14 +22,17 @@ from ..control.discrete import cascade_controller, closed_loop_matrix, discrete_
 from ..control.laws import ControlParams
 from ..errors import BallbotError, ConfigError
 from ..protocol.busload import MAX_WORST_CASE_LOAD, worst_case_bus_load
-from ..protocol.codec import Codec
+from ..protocol.schedule import frame_lengths
 
 __all__ = ["check_bus_load", "check_closed_loop", "check_drive_ids", "load_robot_config"]
 
 
-def load_robot_config(path: str | Path | None = None) -> HwConfig:
-    """Load a hardware YAML and check it against its DBC and its control laws."""
-    cfg = load_config(path)
+def load_robot_config(
+    path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> HwConfig:
+    """Load a hardware YAML (with dotted-key ``overrides``) and check it against its DBC
+    and its control laws."""
+    cfg = load_config(path, overrides)
     check_drive_ids(cfg)
     check_bus_load(cfg)
     check_closed_loop(cfg)
@@ -92,11 +96,21 @@ def check_bus_load(cfg: HwConfig) -> None:
             st.st_mtime_ns,
             st.st_size,
             tuple(sorted(cfg.can.ids.items())),
+            cfg.drive.yaw,
         )
     except OSError:
         key = None  # Codec.from_config names the problem
     cached = _DLC_CACHE.get(key) if key is not None else None
     if cached is None:
+        # The DLCs from the DBC's BO_ lines (no cantools, no python-can: ballbot-plan
+        # starts fast); anything unusual goes to the full codec, which names the problem.
+        # A run loads the full codec anyway and checks the whole DBC there.
+        # The fast path knows the fixed x/y schedule only; the yaw drive's frames (§8.8)
+        # come from the codec's schedule.
+        cached = None if cfg.drive.yaw else frame_lengths(path)
+    if cached is None:
+        from ..protocol.codec import Codec
+
         try:
             codec = Codec.from_config(cfg)
         except ConfigError:
@@ -117,6 +131,7 @@ def check_bus_load(cfg: HwConfig) -> None:
         cycle, cfg.control.rate_hz, c.bitrate, len(c.nodes), c.heartbeat_period_s, heartbeat_dlc
     )
     if cfg.drives.profile == "odrive":  # the drives' frames are CANSimple (docs/DESIGN.md §9.3)
+        from ..protocol.codec import Codec
         from ..protocol.profiles import odrive
 
         load = odrive.bus_load(Codec.from_config(cfg), cfg)["load_percent_worst"] / 100.0

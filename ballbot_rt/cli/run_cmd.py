@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..app.robot import load_robot_config
 from ..errors import UsageError
 from .common import (
     EXIT_FAULT,
@@ -34,6 +33,7 @@ from .common import (
     check_log_dir,
     check_out_path,
     defer_signals,
+    load_robot_config,
     parse_host,
     parse_live,
     parse_seed,

@@ -136,6 +136,7 @@ def check_bus_load(cfg: HwConfig) -> None:
 
         load = odrive.bus_load(Codec.from_config(cfg), cfg)["load_percent_worst"] / 100.0
     elif cfg.drives.profile == "cia402":  # the drives' frames are CANopen (§9.2)
+        from ..protocol.codec import Codec
         from ..protocol.profiles import cia402
 
         load = cia402.bus_load(Codec.from_config(cfg), cfg)["load_percent_worst"] / 100.0

@@ -77,7 +77,8 @@ def test_mujoco_balance_keeps_station_within_the_limit_cycle(mj_noise) -> None:
 
 @pytest.mark.slow
 @pytest.mark.xfail(
-    strict=True, reason="issue 10 item 5 open: stick–slip limit cycle on MuJoCo (DESIGN §3.5)"
+    strict=True,
+    reason="issue 10 item 5 open: stick–slip limit cycle on MuJoCo (docs/DESIGN.md §3.5)",
 )
 def test_mujoco_balance_is_quiet_and_keeps_station(mj_noise) -> None:
     r = mj_noise

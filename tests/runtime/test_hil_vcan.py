@@ -46,12 +46,20 @@ from ballbot_rt.config import HwConfig, load_config
 from ballbot_rt.planner.planfile import Plan, save_plan
 from ballbot_rt.protocol.bus import id_filters, open_bus
 from ballbot_rt.protocol.codec import Codec
+from ballbot_rt.protocol.schedule import OPTIONAL_COMMANDS, OPTIONAL_NODE_MESSAGES
 from ballbot_rt.runtime.states import State
 from ballbot_rt.runtime.telemetry import load_telemetry
 
 from ..vcan_support import REPO, VCAN, VCAN_MARKS, CliProcess, cli_processes
 
 pytestmark = VCAN_MARKS
+
+#: The optional yaw drive's messages (docs/DESIGN.md §8.8): in the DBC, on the bus only
+#: with drive.yaw.
+_YAW_DRIVE_MESSAGES = {
+    *(m for ms in OPTIONAL_NODE_MESSAGES.values() for m in ms),
+    *OPTIONAL_COMMANDS.values(),
+}
 
 VCAN_YAML = REPO / "hw_config" / "vcan.yaml"
 GOAL_XY = (0.1, 0.1)
@@ -250,7 +258,7 @@ def test_controller_and_simulator_processes_reach_the_goal(
         frames = read_can_log(run_dir / "can.log", db, codec)
         assert all(f.crc_ok for f in frames)
         kinds = Counter(f.name for f in frames)
-        assert set(kinds) == {m.name for m in db.messages} - {"ESTOP"}
+        assert set(kinds) == {m.name for m in db.messages} - {"ESTOP"} - _YAW_DRIVE_MESSAGES
         cycles = s["cycles"]
         assert kinds["SYNC"] == kinds["DRIVE_X_CMD"] == kinds["DRIVE_Y_CMD"] == cycles
         for name in ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS"):
@@ -311,7 +319,8 @@ def test_killing_the_simulator_faults_the_controller(
 
         frames = read_can_log(run_dir / "can.log", db, codec)
         assert all(f.crc_ok for f in frames)
-        assert {f.name for f in frames} == {m.name for m in db.messages}  # ESTOP too
+        # ESTOP too; the yaw drive's frames only with drive.yaw (not configured here)
+        assert {f.name for f in frames} == {m.name for m in db.messages} - _YAW_DRIVE_MESSAGES
         me = cfg.can.nodes["controller"]
         estops = [i for i, f in enumerate(frames) if f.name == "ESTOP"]
         assert estops and all(frames[i].signals["Sender"] == me for i in estops)

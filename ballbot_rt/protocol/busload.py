@@ -9,6 +9,7 @@ a schedule is :meth:`~ballbot_rt.protocol.schedule.Schedule.bus_load`.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 from .constants import MAX_DLC
 
@@ -65,3 +66,46 @@ def worst_case_bus_load(
         heartbeat_dlc,
         stuffed=True,
     )
+
+
+def frame_entry(name: str, dlc: int, dlc_wire: int | None = None) -> dict[str, Any]:
+    """One frame of a profile's cycle: name, DLC, nominal and worst-case bits on the wire.
+
+    ``dlc_wire`` is the data field actually sent (0 for a remote request of ``dlc`` bytes).
+    """
+    wire = dlc if dlc_wire is None else dlc_wire
+    return {
+        "name": name,
+        "dlc": dlc,
+        "bits": frame_bits(wire, stuffed=False),
+        "bits_worst": frame_bits(wire),
+    }
+
+
+def profile_bus_load(
+    profile: str,
+    rate_hz: float,
+    bitrate: int,
+    frames: list[dict[str, Any]],
+    heartbeats: list[tuple[float, int]],
+) -> dict[str, Any]:
+    """A drive profile's bus-load summary: per-cycle ``frames`` (:func:`frame_entry`) at
+    ``rate_hz`` plus ``heartbeats`` as (frames per second, DLC) pairs, of ``bitrate``."""
+    nom = sum(f["bits"] for f in frames)
+    worst = sum(f["bits_worst"] for f in frames)
+    hb_nom = sum(n * frame_bits(dlc, stuffed=False) for n, dlc in heartbeats)
+    hb_worst = sum(n * frame_bits(dlc) for n, dlc in heartbeats)
+    return {
+        "profile": profile,
+        "rate_hz": rate_hz,
+        "bitrate": bitrate,
+        "frames_per_cycle": len(frames),
+        "bits_per_cycle": nom,
+        "bits_per_cycle_worst": worst,
+        "cycle_time_us": nom / bitrate * 1e6,
+        "cycle_time_us_worst": worst / bitrate * 1e6,
+        "heartbeats_per_s": sum(n for n, _ in heartbeats),
+        "load_percent": 100.0 * (nom * rate_hz + hb_nom) / bitrate,
+        "load_percent_worst": 100.0 * (worst * rate_hz + hb_worst) / bitrate,
+        "frames": frames,
+    }

@@ -527,58 +527,30 @@ def bus_load(codec: Any, cfg: Any, rate_hz: float | None = None) -> dict[str, An
     per second: the project's heartbeats (controller, IMU), the controller's CiA 301
     heartbeat and every drive's (DLC 1).
     """
-    from ..busload import frame_bits
+    from ..busload import frame_entry, profile_bus_load
     from ..cia402 import cycle_frame_dlcs
 
     sched = codec.schedule
     rate = cfg.control.rate_hz if rate_hz is None else rate_hz
-    bitrate = cfg.can.bitrate
     axes = [a for a in cfg.drives.axes]
-    frames: list[dict[str, Any]] = []
-
-    def add(name: str, dlc: int) -> None:
-        frames.append(
-            {
-                "name": name,
-                "dlc": dlc,
-                "bits": frame_bits(dlc, stuffed=False),
-                "bits_worst": frame_bits(dlc),
-            }
-        )
-
     dlcs = cycle_frame_dlcs(len(axes), SYNC_OVERFLOW)
-    add("SYNC (CiA 301, counter)", dlcs[0])
+    frames = [frame_entry("SYNC (CiA 301, counter)", dlcs[0])]
     for name, node in zip(sched.answers, sched.answer_nodes, strict=True):
         if not node.startswith("drive_"):
-            add(name, codec[name].dlc)
+            frames.append(frame_entry(name, codec[name].dlc))
     for k, a in enumerate(axes):
         t1, t2, r1 = dlcs[1 + 3 * k : 4 + 3 * k]
-        add(f"TPDO1 {a}", t1)
-        add(f"TPDO2 {a}", t2)
-        add(f"RPDO1 {a}", r1)
-    nom = sum(f["bits"] for f in frames)
-    worst = sum(f["bits_worst"] for f in frames)
+        frames += [
+            frame_entry(f"TPDO1 {a}", t1),
+            frame_entry(f"TPDO2 {a}", t2),
+            frame_entry(f"RPDO1 {a}", r1),
+        ]
     own_nodes = [n for n in cfg.can.nodes if not n.startswith("drive_")]
     hb_dlc = codec[sched.heartbeats["controller"]].dlc
-    own_hb_s = len(own_nodes) / cfg.can.heartbeat_period_s
     c = cfg.drives.cia402
     co_hb_s = 1.0 / cfg.can.heartbeat_period_s + len(axes) / (c.heartbeat_producer_ms / 1000.0)
-    hb_nom = own_hb_s * frame_bits(hb_dlc, stuffed=False) + co_hb_s * frame_bits(1, stuffed=False)
-    hb_worst = own_hb_s * frame_bits(hb_dlc) + co_hb_s * frame_bits(1)
-    return {
-        "profile": "cia402",
-        "rate_hz": rate,
-        "bitrate": bitrate,
-        "frames_per_cycle": len(frames),
-        "bits_per_cycle": nom,
-        "bits_per_cycle_worst": worst,
-        "cycle_time_us": nom / bitrate * 1e6,
-        "cycle_time_us_worst": worst / bitrate * 1e6,
-        "heartbeats_per_s": own_hb_s + co_hb_s,
-        "load_percent": 100.0 * (nom * rate + hb_nom) / bitrate,
-        "load_percent_worst": 100.0 * (worst * rate + hb_worst) / bitrate,
-        "frames": frames,
-    }
+    heartbeats = [(len(own_nodes) / cfg.can.heartbeat_period_s, hb_dlc), (co_hb_s, 1)]
+    return profile_bus_load("cia402", rate, cfg.can.bitrate, frames, heartbeats)
 
 
 def board_rx_ids(cfg: Any) -> list[int]:

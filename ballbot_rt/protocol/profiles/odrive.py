@@ -753,54 +753,27 @@ def bus_load(codec: Any, cfg: Any, rate_hz: float | None = None) -> dict[str, An
     field), its 8-byte encoder answer and the 8-byte torque command; per second: the
     controller's and the IMU's heartbeats and every board's 8-byte heartbeat.
     """
-    from ..busload import frame_bits
+    from ..busload import frame_entry, profile_bus_load
 
     sched = codec.schedule
     rate = cfg.control.rate_hz if rate_hz is None else rate_hz
-    bitrate = cfg.can.bitrate
     axes = axes_from_config(cfg)
-    frames: list[dict[str, Any]] = []
-
-    def add(name: str, dlc_wire: int, dlc: int) -> None:
-        frames.append(
-            {
-                "name": name,
-                "dlc": dlc,
-                "bits": frame_bits(dlc_wire, stuffed=False),
-                "bits_worst": frame_bits(dlc_wire),
-            }
-        )
-
-    add(sched.sync, codec[sched.sync].dlc, codec[sched.sync].dlc)
+    frames = [frame_entry(sched.sync, codec[sched.sync].dlc)]
     for name, node in zip(sched.answers, sched.answer_nodes, strict=True):
         if not node.startswith("drive_"):
-            add(name, codec[name].dlc, codec[name].dlc)
+            frames.append(frame_entry(name, codec[name].dlc))
     for a in axes:
-        add(f"Get_Encoder_Estimates RTR {a.name}", 0, 8)  # a remote frame has no data field
-        add(f"Get_Encoder_Estimates {a.name}", 8, 8)
-        add(f"Set_Input_Torque {a.name}", 8, 8)
-    nom = sum(f["bits"] for f in frames)
-    worst = sum(f["bits_worst"] for f in frames)
+        # a remote frame has no data field
+        frames.append(frame_entry(f"Get_Encoder_Estimates RTR {a.name}", 8, dlc_wire=0))
+        frames.append(frame_entry(f"Get_Encoder_Estimates {a.name}", 8))
+        frames.append(frame_entry(f"Set_Input_Torque {a.name}", 8))
     own_nodes = [n for n in cfg.can.nodes if not n.startswith("drive_")]
     hb_dlc = codec[sched.heartbeats["controller"]].dlc
-    own_hb_s = len(own_nodes) / cfg.can.heartbeat_period_s
-    od_hb_s = len(axes) / cfg.drives.odrive.heartbeat_period_s
-    hb_nom = own_hb_s * frame_bits(hb_dlc, stuffed=False) + od_hb_s * frame_bits(8, stuffed=False)
-    hb_worst = own_hb_s * frame_bits(hb_dlc) + od_hb_s * frame_bits(8)
-    return {
-        "profile": "odrive",
-        "rate_hz": rate,
-        "bitrate": bitrate,
-        "frames_per_cycle": len(frames),
-        "bits_per_cycle": nom,
-        "bits_per_cycle_worst": worst,
-        "cycle_time_us": nom / bitrate * 1e6,
-        "cycle_time_us_worst": worst / bitrate * 1e6,
-        "heartbeats_per_s": own_hb_s + od_hb_s,
-        "load_percent": 100.0 * (nom * rate + hb_nom) / bitrate,
-        "load_percent_worst": 100.0 * (worst * rate + hb_worst) / bitrate,
-        "frames": frames,
-    }
+    heartbeats = [
+        (len(own_nodes) / cfg.can.heartbeat_period_s, hb_dlc),
+        (len(axes) / cfg.drives.odrive.heartbeat_period_s, 8),
+    ]
+    return profile_bus_load("odrive", rate, cfg.can.bitrate, frames, heartbeats)
 
 
 def board_rx_ids(cfg: Any) -> list[int]:

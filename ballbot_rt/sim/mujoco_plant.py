@@ -28,11 +28,16 @@ __all__ = ["ContactSpec", "MujocoPlant", "mjcf"]
 # 0–2 ball linear velocity (world), 3–5 ball angular velocity (ball frame),
 # 6–8 body angular velocity relative to the ball, in body axes (§8.2).
 _DOF_JOINT = 6
-# Drive-friction constraint (the ball joint's frictionloss, §8.3): d_max = 0.9999 is
-# MuJoCo's stiffest impedance (regulariser R = (1 − d)/d · A); with a time constant of two
-# sub-steps (MuJoCo's stability limit for a velocity constraint) a constant torque below
-# D_c creeps at ~1e-5 rad/s instead of the default's 2.5e-4 rad/s (sub-count in 10 s).
+# Drive-friction constraint (the ball joint's frictionloss, §8.3). The main solver's
+# frictionloss row is soft (regulariser R = (1 − d)/d · A): even at d_max = 0.9999, MuJoCo's
+# stiffest impedance, and a time constant of two sub-steps (its stability limit) a constant
+# torque below D_c creeps at ~1e-5 rad/s. The noslip post-solver (mj_solNoSlip) re-solves the
+# dry-friction rows (dof frictionloss, then the contact's friction) without the regulariser,
+# clamped to ±D_c: the stick is exact (the joint's velocity → 0 to rounding, no encoder count
+# in 10 s at 0.999 D_c) and the joint breaks away at D_c. One pass suffices (1, 2, 5 and 10
+# passes hold the same stick, measured); it costs ~30 % of a step.
 _FRICTION_SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
+_NOSLIP_ITERATIONS = 1
 # RK4, one step per control period by default (sim.mujoco_substeps): it matches the planar
 # RK4 (4 sub-steps of 0.5 ms) to µm at 1/3 of the cost of 4 semi-implicit Euler steps,
 # which are first order and drift ~0.1 mm per 0.2 s from it (docs/DESIGN.md §8.3).
@@ -73,7 +78,7 @@ def mjcf(spec: PlantSpec, contact: ContactSpec = ContactSpec()) -> str:
     return f"""<mujoco model="ballbot">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{h!r}" gravity="0 0 {-p.g_mps2!r}" integrator="{_INTEGRATOR}"
-          cone="elliptic"/>
+          cone="elliptic" noslip_iterations="{_NOSLIP_ITERATIONS}"/>
   <worldbody>
     <geom name="floor" type="plane" size="0 0 1" {contact_attrs}/>
     <body name="ball" pos="0 0 {p.r_ball_m!r}">

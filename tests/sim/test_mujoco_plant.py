@@ -124,11 +124,12 @@ def _zero_g(hw: HwConfig) -> PlantSpec:
     return dataclasses.replace(spec, model=dataclasses.replace(spec.model, g_mps2=0.0))
 
 
-@pytest.mark.parametrize("fraction", [0.5, 0.98])
+@pytest.mark.parametrize("fraction", [0.5, 0.98, 0.999])
 def test_a_torque_below_coulomb_does_not_move_the_joint_in_10_s(hw: HwConfig, fraction: float):
-    """MuJoCo's default frictionloss is soft and creeps ~2.5e-4 rad/s under a torque below
-    D_c; the plant's settings (§8.3) keep the creep below one encoder count in 10 s (no
-    gravity: the upright robot's own instability would amplify any rounding)."""
+    """MuJoCo's frictionloss is soft and creeps under a torque below D_c (~2.5e-4 rad/s by
+    default, ~1e-5 rad/s at the stiffest impedance); the noslip pass (§8.3) makes the stick
+    exact, as a real gearbox's: not an encoder count in 10 s, far below it (no gravity: the
+    upright robot's own instability would amplify any rounding)."""
     spec = _zero_g(hw)
     plant = MujocoPlant(spec)
     amps = fraction * spec.model.d_coulomb_nm / spec.torque_per_amp_nm
@@ -136,13 +137,34 @@ def test_a_torque_below_coulomb_does_not_move_the_joint_in_10_s(hw: HwConfig, fr
     plant.set_current(1, -amps)
     plant.advance(round(10.0 / plant.substep_s))
     for axis in (0, 1):
-        assert abs(plant.encoder_angle_rad(axis)) < 1.5 * ENCODER_COUNT_RAD * fraction / 0.98
-    assert max(abs(v) for v in plant.world_position_m()) < 1e-6
-    # above D_c it slips at once
+        assert abs(plant.encoder_angle_rad(axis)) < 1e-9 * ENCODER_COUNT_RAD
+    assert max(abs(v) for v in plant.world_position_m()) < 1e-12
+
+
+@pytest.mark.parametrize("fraction", [1.001, 1.01])
+def test_the_joint_breaks_away_at_coulomb_and_slides_without_leak(hw: HwConfig, fraction: float):
+    """Above D_c the joint slips at once, and the friction is D_c, not less: 1 s of
+    (fraction − 1) D_c net torque turns the joint as far as the frictionless one turned by
+    that net torque (a leaking soft friction would turn it farther)."""
+    spec = dataclasses.replace(_zero_g(hw), current_lag_s=0.0)  # the torque steps at t = 0
+    amps = fraction * spec.model.d_coulomb_nm / spec.torque_per_amp_nm
     slip = MujocoPlant(spec)
-    slip.set_current(0, 1.2 * spec.model.d_coulomb_nm / spec.torque_per_amp_nm)
+    slip.set_current(0, amps)
     slip.advance(round(1.0 / slip.substep_s))
-    assert slip.encoder_angle_rad(0) > 0.1
+    free_spec = dataclasses.replace(
+        spec, model=dataclasses.replace(spec.model, d_coulomb_nm=0.0)
+    )
+    free = MujocoPlant(free_spec)
+    free.set_current(0, (fraction - 1.0) * spec.model.d_coulomb_nm / spec.torque_per_amp_nm)
+    free.advance(round(1.0 / free.substep_s))
+    assert slip.encoder_angle_rad(0) > 10.0 * ENCODER_COUNT_RAD
+    assert slip.encoder_angle_rad(0) == pytest.approx(free.encoder_angle_rad(0), rel=1e-3)
+    assert abs(slip.encoder_angle_rad(1)) < 1e-9
+
+
+def test_the_model_has_the_noslip_pass(hw: HwConfig) -> None:
+    """The exact stick comes from MuJoCo's noslip post-solver on the frictionloss rows."""
+    assert _mj(hw).model.opt.noslip_iterations >= 1
 
 
 def test_the_ball_does_not_sink_into_the_floor(hw: HwConfig) -> None:

@@ -54,8 +54,9 @@ control:
   # noise in τ_fb came out × D̂_c/τ_s as current (0.54 A rms at rest instead of the linear
   # loop's 0.14 A) and kicked the resting ball into stick–slip; filtered 0.15 A
   # (tools/bench_noise.py, docs/DESIGN.md §3.5). 0 = unfiltered.
-  # On sim.plant: mujoco the ball rocks ±5 mm (0.37 A) in a stick–slip limit cycle started
-  # by the solver's creeping stick; no setting of these four fixes it (docs/DESIGN.md §3.5, open).
+  # Quiet only at an exact equilibrium: any lean (on sim.plant: mujoco the solver's rounding,
+  # on a robot always) makes the stuck robot fall, and the ball then rocks ±5 mm (0.37 A) in
+  # a stick–slip limit cycle; no setting of these four fixes it (docs/DESIGN.md §3.5, open).
   friction_comp_filter_hz: 0.5
   heading:                  # yaw drive's PID on wrap(ψ_ref − ψ) → torque [N·m/rad] (§8.8)
     kp: 1800.0              # I_yaw ω² at ω ≈ 30 rad/s (I_yaw = 2 kg·m²)

@@ -3,8 +3,9 @@
 The committed config (friction, IMU noise, command delay, friction compensation) in
 lockstep, plan-free: the measured noise and the plant's position are physics, not wall
 clock. 20 s here; ``tools/bench_noise.py [--plant mujoco]`` prints the 60 s numbers. The
-planar plant meets the target; the MuJoCo plant (needs ``mujoco``) is checked against its
-measured limit cycle, the target kept as a strict xfail (issue 10 item 5 is open there).
+planar plant meets the target from its exactly upright start; the MuJoCo plant (needs
+``mujoco``) is checked against its measured limit cycle, the target kept as a strict xfail
+(issue 10 item 5 is open there).
 """
 
 from __future__ import annotations
@@ -49,12 +50,13 @@ def test_balance_is_quiet_and_keeps_station(hw: HwConfig, tmp_path) -> None:
 
 
 # --- The MuJoCo plant (docs/DESIGN.md §3.5 "On the MuJoCo plant", issue 10 item 5) ---
-# There the resting ball does not stay at rest: the soft frictionloss stick creeps, the joint
-# sticks with the robot slightly off balance, the stuck robot (ball and body one rigid
-# inverted pendulum: the drive torque is internal) falls until the feedback breaks the joint
-# away, and the slide overshoots into the next stick — a stick–slip limit cycle of ±5 mm with
-# ~0.35 A rms. These bounds are what it is today (a regression guard); the item's target is
-# the strict xfail below.
+# There the resting ball does not stay at rest. The drive's stick is exact (the noslip pass,
+# §8.3), but a stuck robot is one rigid inverted pendulum (the drive torque is internal): its
+# pitch grows from the solver's rounding at ≈ 2.2 /s until the feedback breaks the joint away
+# (≈ 5 s), and the slide overshoots into the next stick — a stick–slip limit cycle of ±5 mm
+# with ~0.35 A rms. The planar plant is quiet only because its upright stuck robot is exactly
+# at its equilibrium (a 1e-6° start cycles too). These bounds are what it is today (a
+# regression guard); the item's target is the strict xfail below.
 MJ_SECONDS = 20.0
 MJ_MAX_NOISE_A = 0.5
 MJ_MAX_STATION_M = 0.01  # issue 10: station keeping ≤ 1 cm on MuJoCo
@@ -78,9 +80,31 @@ def test_mujoco_balance_keeps_station_within_the_limit_cycle(mj_noise) -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 10 item 5 open: stick–slip limit cycle on MuJoCo (docs/DESIGN.md §3.5)",
+    reason="issue 10 item 5 open: the stuck robot falls into a stick–slip limit cycle "
+    "(docs/DESIGN.md §3.5)",
 )
 def test_mujoco_balance_is_quiet_and_keeps_station(mj_noise) -> None:
     r = mj_noise
     assert max(r.noise_rms_a) <= MAX_NOISE_A, r
     assert r.station_max_m <= MAX_STATION_M and r.station_final_m <= MAX_STATION_M, r
+
+
+@pytest.fixture(scope="module")
+def planar_off_upright(hw: HwConfig, tmp_path_factory):
+    """The planar plant started a millionth of a degree off upright in x (y exactly upright)."""
+    sim = dataclasses.replace(hw.sim, plant="planar", initial_tilt_deg=[1e-6, 0.0])
+    return balance_noise(
+        dataclasses.replace(hw, sim=sim), MJ_SECONDS, tmp_path_factory.mktemp("planar_off")
+    )
+
+
+@pytest.mark.slow
+def test_the_planar_plant_is_quiet_only_at_its_exact_equilibrium(planar_off_upright) -> None:
+    """docs/DESIGN.md §3.5: 1e-6° off upright the stuck robot falls and x runs into the same
+    limit cycle as MuJoCo; y, exactly upright, stays quiet. (When a law fixes the cycle, this
+    and the strict xfail above change together.)"""
+    r = planar_off_upright
+    assert r.end == "completed"
+    assert r.noise_rms_a[1] <= MAX_NOISE_A, r
+    assert MAX_NOISE_A < r.noise_rms_a[0] <= MJ_MAX_NOISE_A, r
+    assert r.station_max_m <= MJ_MAX_STATION_M, r

@@ -151,9 +151,7 @@ def test_the_joint_breaks_away_at_coulomb_and_slides_without_leak(hw: HwConfig, 
     slip = MujocoPlant(spec)
     slip.set_current(0, amps)
     slip.advance(round(1.0 / slip.substep_s))
-    free_spec = dataclasses.replace(
-        spec, model=dataclasses.replace(spec.model, d_coulomb_nm=0.0)
-    )
+    free_spec = dataclasses.replace(spec, model=dataclasses.replace(spec.model, d_coulomb_nm=0.0))
     free = MujocoPlant(free_spec)
     free.set_current(0, (fraction - 1.0) * spec.model.d_coulomb_nm / spec.torque_per_amp_nm)
     free.advance(round(1.0 / free.substep_s))

@@ -101,6 +101,27 @@ class PidGains:
 
 
 @dataclass(frozen=True, kw_only=True)
+class QuietConfig:
+    """``control.quiet:``: the event-based law of a stuck joint at rest (control/quiet.py)."""
+
+    enabled: bool = _f(default=False)
+    breakaway_nm: float = _f(default=4.2, gt=0.0, le=100.0)  # D̂_c for the brake's stop
+    hold_nm: float = _f(default=4.2, ge=0.0, le=100.0)  # held while stuck, below break-away
+    pulse_nm: float = _f(default=0.5, gt=0.0, le=100.0)  # push: this above the hold
+    brake_nm: float = _f(default=1.0, ge=0.0, le=100.0)  # brake: this below the hold
+    trigger_radps: float = _f(default=1e-3, gt=0.0, le=1.0)  # |u| that fires a push
+    reset_radps: float = _f(default=2e-4, ge=0.0, le=1.0)  # |u| a push aims to leave
+    reverse_radps: float = _f(default=1e-4, ge=0.0, le=1.0)  # … when it turns the walk back
+    abort_radps: float = _f(default=0.02, gt=0.0, le=10.0)  # |u| beyond: continuous law
+    band_m: float = _f(default=0.0015, gt=0.0, le=0.1)  # walk back beyond this from station
+    exit_band_m: float = _f(default=0.004, gt=0.0, le=0.1)  # continuous law beyond this
+    ramp_nm_per_s: float = _f(default=10.0, gt=0.0, le=1e4)  # hold reversal rate
+    observer_hz: float = _f(default=1.0, gt=0.0, le=100.0)  # (ψ, ψ̇) observer bandwidth
+    stuck_speed_radps: float = _f(default=1e-3, gt=0.0, le=1.0)  # |θ̇| below: stuck
+    enter_s: float = _f(default=0.2, gt=0.0, le=10.0)  # stuck this long before taking over
+
+
+@dataclass(frozen=True, kw_only=True)
 class ControlConfig:
     """``control:``: loop rate [Hz], PID gains, saturations, slew, friction compensation."""
 
@@ -122,6 +143,8 @@ class ControlConfig:
     heading: PidGains = _f(
         default=PidGains(kp=1800.0, ki=4000.0, kd=96.0, integral_limit=30.0, derivative_on="error")
     )
+    # the event-based law of a stuck joint at rest (control/quiet.py, docs/DESIGN.md §3.5)
+    quiet: QuietConfig = _f(default=QuietConfig())
 
     @property
     def period_s(self) -> float:

@@ -55,6 +55,7 @@ from dataclasses import dataclass
 
 from ..config import HwConfig, PidGains
 from .pid import Pid
+from .quiet import OFF, QuietParams, QuietRest
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +77,7 @@ class ControlParams:
     # mutate: equivalent — from_config sets it; unused with the default friction_comp_nm = 0
     friction_comp_torque_nm: float = 1.0  # τ_s: near rest, ramp of sat(τ_fb/τ_s)
     friction_comp_filter_hz: float = 0.0  # near rest: τ_fb low-passed at this cutoff, 0 = raw
+    quiet: QuietParams | None = None  # event-based law of a stuck joint at rest, None = off
 
     def __post_init__(self) -> None:
         for name in (
@@ -130,6 +132,7 @@ class ControlParams:
             friction_comp_speed_radps=c.friction_comp_speed_radps,
             friction_comp_torque_nm=c.friction_comp_torque_nm,
             friction_comp_filter_hz=c.friction_comp_filter_hz,
+            quiet=QuietParams.from_config(cfg, rate_hz) if c.quiet.enabled else None,
         )
 
     def with_gains(self, balance: PidGains, tracking: PidGains) -> ControlParams:
@@ -164,6 +167,7 @@ class PlaneController:
         "phi_c",
         "phi_c_saturated",
         "phi_d",
+        "quiet",
         "saturated",
         "tau_fb_lp_nm",
         "tau_fb_nm",
@@ -191,6 +195,7 @@ class PlaneController:
         self._inv_fc_torque = 1.0 / params.friction_comp_torque_nm
         f_hz = params.friction_comp_filter_hz
         self._fc_alpha = 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 1.0
+        self.quiet = QuietRest(params.quiet) if params.quiet is not None else None
         self.reset()
 
     def reset(self, current_a: float = 0.0) -> None:
@@ -201,6 +206,8 @@ class PlaneController:
         """
         self.outer.reset()
         self.inner.reset()
+        if self.quiet is not None:
+            self.quiet.reset()
         lim = self._limit_a
         c = float(current_a) if math.isfinite(current_a) else 0.0
         # mutate: equivalent[> → >=; < → <=] — clamping at equality gives the same value
@@ -270,7 +277,11 @@ class PlaneController:
             hi_a = lim
 
         # Outer loop (Fig. 5, Eq. 15); integrator frozen while the current saturated.
-        phi_c = self.outer.update(theta_p, theta, dtheta_p, dtheta, integrate=not self.saturated)
+        quiet = self.quiet
+        # While the quiet-rest law holds the robot the outer integrator is frozen (it would
+        # wind up on the millimetres the law leaves).
+        integrate = not self.saturated and (quiet is None or quiet.mode == OFF)
+        phi_c = self.outer.update(theta_p, theta, dtheta_p, dtheta, integrate=integrate)
         phi_d = phi_p + phi_c
 
         # Inner loop (Fig. 4) on the centre-of-mass projection. τ = τ_off − u (τ_off =
@@ -288,6 +299,12 @@ class PlaneController:
             out_max=tau_off - lo_a * kt,
         )
         tau = tau_off - u
+        if quiet is not None:
+            at_rest = phi_p == 0.0 and dphi_p == 0.0 and dtheta_p == 0.0
+            tau_q = quiet.step(phi, dphi, theta, dtheta, theta + phi - theta_p, at_rest, tau)
+            if quiet.mode != OFF:
+                tau_fc = tau_q - tau_ff_used + u  # so that τ = τ_ff + τ_fc + τ_fb still holds
+                tau = tau_q
         current = tau * self._inv_kt
         if not math.isfinite(current):  # overflow of finite but absurd inputs
             # Unreachable for finite inputs (u is clamped to τ_off ± lim·kt); kept as a guard.

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 from ..config import HwConfig
 
-__all__ = ["OFF", "HOLD", "PUSH", "BRAKE", "QuietParams", "QuietRest"]
+__all__ = ["BRAKE", "HOLD", "OFF", "PUSH", "QuietParams", "QuietRest"]
 
 OFF, HOLD, PUSH, BRAKE = 0, 1, 2, 3  # mode: continuous law; holding; pushing; braking
 ARM_FRACTION = 0.5  # |u| over this × trigger turns the hold towards the fall
@@ -114,20 +114,20 @@ class QuietRest:
         "_k_obs",
         "_lam",
         "_lam_sq",
+        "_late",
         "_pulse",
         "_ramp",
         "_reset_u",
         "_reverse_u",
         "_stuck_v",
-        "_late",
         "_trigger",
         "_u_arm",
         "dpsi",
         "hold_dir",
         "hold_nm",
         "mode",
-        "psi",
         "primed",
+        "psi",
         "stuck_n",
         "target_u",
         "tau_nm",
@@ -213,18 +213,17 @@ class QuietRest:
             not at_rest or abs(u) > self._abort or abs(pos_err_rad) > self._exit_band
         ):
             mode = OFF
-        elif mode == OFF:
-            if (
-                at_rest
-                and self.stuck_n >= self._enter_n
-                and abs(u) < self._trigger
-                and abs(pos_err_rad) < self._exit_band
-                and abs(tau_law_nm) < self._hold + self._pulse
-            ):
-                mode = HOLD
-                self.hold_nm = tau_law_nm
-                self.hold_dir = 0.0  # undecided until the fall shows its direction
-                self.walk = 0.0  # undecided: the first fall's direction
+        elif mode == OFF and (
+            at_rest
+            and self.stuck_n >= self._enter_n
+            and abs(u) < self._trigger
+            and abs(pos_err_rad) < self._exit_band
+            and abs(tau_law_nm) < self._hold + self._pulse
+        ):
+            mode = HOLD
+            self.hold_nm = tau_law_nm
+            self.hold_dir = 0.0  # undecided until the fall shows its direction
+            self.walk = 0.0  # undecided: the first fall's direction
         if mode == HOLD:
             if not stuck and self.stuck_n == 0 and self.timer_n > 2:
                 mode = OFF  # the hold itself slides: it is above the real break-away
@@ -255,7 +254,7 @@ class QuietRest:
                     same = self.walk == self.hold_dir
                     self.target_u = self.walk * (self._reset_u if same else self._reverse_u)
                     self.timer_n = 0
-        if mode == PUSH or mode == BRAKE:
+        if mode in (PUSH, BRAKE):
             self.timer_n += 1
             s = self.hold_dir  # the fall's direction is the slide's
             if mode == PUSH:

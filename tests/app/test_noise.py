@@ -2,10 +2,10 @@
 
 The committed config (friction, IMU noise, command delay, friction compensation) in
 lockstep, plan-free: the measured noise and the plant's position are physics, not wall
-clock. 20 s here; ``tools/bench_noise.py [--plant mujoco]`` prints the 60 s numbers. The
-planar plant meets the target from its exactly upright start; the MuJoCo plant (needs
-``mujoco``) is checked against its measured limit cycle, the target kept as a strict xfail
-(issue 10 item 5 is open there).
+clock. ``tools/bench_noise.py [--plant mujoco]`` prints the same numbers. The quiet-rest law
+(control/quiet.py) is what keeps a stuck, falling robot out of the stick–slip limit cycle:
+the MuJoCo plant (needs ``mujoco``) is checked on issue 10 item 5's own 60 s measure, the
+planar plant started off its exact equilibrium with the law on and off.
 """
 
 from __future__ import annotations
@@ -44,22 +44,25 @@ def test_balance_is_quiet_and_keeps_station(hw: HwConfig, tmp_path) -> None:
     assert max(r.noise_rms_a) <= MAX_NOISE_A, r
     assert r.station_max_m <= MAX_STATION_M and r.station_final_m <= MAX_STATION_M, r
     # The same run with the unfiltered feedback sign (the old law) is the loud one.
-    loud = dataclasses.replace(hw.control, friction_comp_filter_hz=0.0, friction_comp_torque_nm=1.0)
+    # (Quiet-rest law off: this compares the compensation's filter.)
+    loud = dataclasses.replace(
+        hw.control,
+        friction_comp_filter_hz=0.0,
+        friction_comp_torque_nm=1.0,
+        quiet=dataclasses.replace(hw.control.quiet, enabled=False),
+    )
     r_loud = balance_noise(dataclasses.replace(hw, control=loud), 8.0, tmp_path)
     assert min(r_loud.noise_rms_a) > 2.0 * max(r.noise_rms_a), r_loud
 
 
 # --- The MuJoCo plant (docs/DESIGN.md §3.5 "On the MuJoCo plant", issue 10 item 5) ---
-# There the resting ball does not stay at rest. The drive's stick is exact (the noslip pass,
-# §8.3), but a stuck robot is one rigid inverted pendulum (the drive torque is internal): its
-# pitch grows from the solver's rounding at ≈ 2.2 /s until the feedback breaks the joint away
-# (≈ 5 s), and the slide overshoots into the next stick — a stick–slip limit cycle of ±5 mm
-# with ~0.35 A rms. The planar plant is quiet only because its upright stuck robot is exactly
-# at its equilibrium (a 1e-6° start cycles too). These bounds are what it is today (a
-# regression guard); the item's target is the strict xfail below.
-MJ_SECONDS = 20.0
-MJ_MAX_NOISE_A = 0.5
-MJ_MAX_STATION_M = 0.01  # issue 10: station keeping ≤ 1 cm on MuJoCo
+# There the resting ball does not stay at rest by itself: a stuck robot is one rigid inverted
+# pendulum (the drive torque is internal) whose pitch grows from the solver's rounding; the
+# continuous law answers with a stick–slip limit cycle (±5 mm, ~0.37 A rms). The quiet-rest
+# law holds the joint stuck and corrects the fall with rare, short, computed pushes. The
+# target is a 60 s measure (the take-over transient is amortised over it): 60 s here.
+MJ_SECONDS = 60.0
+PLANAR_SECONDS = 20.0
 
 
 @pytest.fixture(scope="module")
@@ -70,41 +73,34 @@ def mj_noise(hw: HwConfig, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_mujoco_balance_keeps_station_within_the_limit_cycle(mj_noise) -> None:
+def test_mujoco_balance_is_quiet_and_keeps_station(hw: HwConfig, mj_noise) -> None:
+    assert hw.control.quiet.enabled
     r = mj_noise
     assert r.end == "completed"
-    assert max(r.noise_rms_a) <= MJ_MAX_NOISE_A, r
-    assert r.station_max_m <= MJ_MAX_STATION_M and r.station_final_m <= MJ_MAX_STATION_M, r
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 10 item 5 open: the stuck robot falls into a stick–slip limit cycle "
-    "(docs/DESIGN.md §3.5)",
-)
-def test_mujoco_balance_is_quiet_and_keeps_station(mj_noise) -> None:
-    r = mj_noise
     assert max(r.noise_rms_a) <= MAX_NOISE_A, r
     assert r.station_max_m <= MAX_STATION_M and r.station_final_m <= MAX_STATION_M, r
 
 
-@pytest.fixture(scope="module")
-def planar_off_upright(hw: HwConfig, tmp_path_factory):
+def _planar_off_upright(hw: HwConfig, tmp_path, *, quiet: bool):
     """The planar plant started a millionth of a degree off upright in x (y exactly upright)."""
     sim = dataclasses.replace(hw.sim, plant="planar", initial_tilt_deg=[1e-6, 0.0])
-    return balance_noise(
-        dataclasses.replace(hw, sim=sim), MJ_SECONDS, tmp_path_factory.mktemp("planar_off")
+    ctl = dataclasses.replace(
+        hw.control, quiet=dataclasses.replace(hw.control.quiet, enabled=quiet)
     )
+    return balance_noise(dataclasses.replace(hw, sim=sim, control=ctl), PLANAR_SECONDS, tmp_path)
 
 
 @pytest.mark.slow
-def test_the_planar_plant_is_quiet_only_at_its_exact_equilibrium(planar_off_upright) -> None:
-    """docs/DESIGN.md §3.5: 1e-6° off upright the stuck robot falls and x runs into the same
-    limit cycle as MuJoCo; y, exactly upright, stays quiet. (When a law fixes the cycle, this
-    and the strict xfail above change together.)"""
-    r = planar_off_upright
+def test_off_its_exact_equilibrium_the_planar_plant_needs_the_quiet_law(
+    hw: HwConfig, tmp_path
+) -> None:
+    """docs/DESIGN.md §3.5: 1e-6° off upright the stuck robot falls; the continuous law alone
+    runs into the limit cycle in x (y, exactly upright, stays quiet), the quiet law does not."""
+    loud = _planar_off_upright(hw, tmp_path / "off", quiet=False)
+    assert loud.end == "completed"
+    assert loud.noise_rms_a[1] <= MAX_NOISE_A, loud
+    assert loud.noise_rms_a[0] > MAX_NOISE_A, loud
+    r = _planar_off_upright(hw, tmp_path / "on", quiet=True)
     assert r.end == "completed"
-    assert r.noise_rms_a[1] <= MAX_NOISE_A, r
-    assert MAX_NOISE_A < r.noise_rms_a[0] <= MJ_MAX_NOISE_A, r
-    assert r.station_max_m <= MJ_MAX_STATION_M, r
+    assert max(r.noise_rms_a) <= MAX_NOISE_A, r
+    assert r.station_max_m <= MAX_STATION_M and r.station_final_m <= MAX_STATION_M, r

@@ -59,6 +59,25 @@ control:
   # loop's 0.14 A) and kicked the resting ball into stick–slip; filtered 0.15 A
   # (tools/bench_noise.py, docs/DESIGN.md §3.5). 0 = unfiltered.
   friction_comp_filter_hz: 0.5
+  # Quiet rest (control/quiet.py, docs/DESIGN.md §3.5): at rest with the joint stuck, hold a
+  # torque below break-away the way the robot falls and fire one computed push + brake when
+  # the stuck robot's unstable mode u reaches the trigger (issue 10 item 5).
+  quiet:
+    enabled: true
+    breakaway_nm: 4.39        # D̂_c for the predicted stop (identify on hardware)
+    hold_nm: 4.2              # held while stuck: below break-away
+    pulse_nm: 1.0             # push: this above the hold
+    brake_nm: 0.3             # brake: this below the hold
+    trigger_radps: 6.0e-4     # |u| that fires (the observer's noise is ~1e-4)
+    reset_radps: 2.5e-4       # |u| a push leaves, the same way: the next fall is that way
+    reverse_radps: 1.0e-4     # … when it turns the walk back (slower fall: the hold ramps)
+    abort_radps: 0.02
+    band_m: 0.0025            # turn the walk back beyond this from the station
+    exit_band_m: 0.0045       # hand back to the continuous law beyond this
+    ramp_nm_per_s: 8.0        # hold reversal: ~1 s for 8.4 N·m (slow: effort, not buzz)
+    observer_hz: 1.0
+    stuck_speed_radps: 1.0e-3
+    enter_s: 0.2
   heading:                  # yaw drive's PID on wrap(ψ_ref − ψ) → torque [N·m/rad] (§8.8)
     kp: 1800.0              # I_yaw ω² at ω ≈ 30 rad/s (I_yaw = 2 kg·m²)
     ki: 4000.0

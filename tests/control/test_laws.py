@@ -18,7 +18,8 @@ from ballbot_rt.model import accelerations
 
 @pytest.fixture
 def params(hw: HwConfig) -> ControlParams:
-    return ControlParams.from_config(hw)
+    # The continuous law; the quiet-rest law at rest has its own tests (test_quiet.py).
+    return dataclasses.replace(ControlParams.from_config(hw), quiet=None)
 
 
 def no_comp(p: ControlParams) -> ControlParams:

@@ -78,6 +78,7 @@ def test_cascade_lti_model_matches_the_plane_controller(hw: HwConfig) -> None:
     p = dataclasses.replace(
         base.with_gains(balance, tracking),
         friction_comp_nm=0.0,
+        quiet=None,
         current_limit_a=1e12,
         current_slew_a_per_s=1e15,
         phi_c_limit_rad=1e3,
@@ -243,7 +244,7 @@ def linear_params(hw: HwConfig, mode: str) -> ControlParams:
     bal = dataclasses.replace(p.balance, derivative_on=mode)
     trk = dataclasses.replace(p.tracking, derivative_on=mode)
     return dataclasses.replace(
-        p.with_gains(bal, trk), friction_comp_nm=0.0, current_slew_a_per_s=1e12
+        p.with_gains(bal, trk), friction_comp_nm=0.0, quiet=None, current_slew_a_per_s=1e12
     )
 
 

@@ -21,8 +21,8 @@ stop under the brake, θ + θ̇|θ̇| / (2 a_b), reaches θ*; the brake ends whe
 
 u* = ±``reset_radps`` is chosen so the next fall goes the same way (the hold need not
 reverse: each event moves the ball a fraction of a millimetre that way) until the ball is
-``band_m`` from the station; then u* changes sign and the hold ramps over at ``ramp_nm_per_s``
-during the fall. Anything unusual — the plan moving, |u| over ``abort_radps``, the ball
+``band_m`` from the station; then u* changes sign, and once the fall shows it has turned
+(|u| over half the trigger) the hold ramps over at ``ramp_nm_per_s``. Anything unusual — the plan moving, |u| over ``abort_radps``, the ball
 beyond ``exit_band_m``, a slip while holding, a push that does not break away — hands back to
 the continuous law (:mod:`.laws`), which runs every cycle underneath.
 
@@ -267,8 +267,7 @@ class QuietRest:
             if mode == BRAKE and (s * dtheta <= 0.0 or stuck):
                 mode = HOLD
                 self.timer_n = 0
-                # The next fall goes the way of target_u; hold that way.
-                self.hold_dir = 1.0 if self.target_u > 0.0 else -1.0
+                # Keep holding this way until the next fall shows its direction.
         if mode == OFF:
             self.timer_n = 0
             self.mode = OFF

@@ -78,7 +78,7 @@ def run_quiet(hw: HwConfig, phi0: float, seconds: float) -> tuple[QuietRest, lis
     for _ in range(round(seconds * hw.control.rate_hz)):
         pl = plant
         tau = q.step(pl.phi, pl.dphi, pl.theta, pl.dtheta, pl.theta + pl.phi, True, 0.0)
-        log.append((q.mode, tau, pl.theta + pl.phi))
+        log.append((q.mode, tau, pl.theta + pl.phi, q.u))
         plant.step(tau)
     return q, log, plant
 
@@ -97,11 +97,11 @@ def test_a_stuck_falling_robot_is_held_below_breakaway_then_pushed_the_way_it_fa
     qp = QuietParams.from_config(cfg)
     for sign in (1.0, -1.0):
         _q, log, _ = run_quiet(hw, sign * 2e-5, 6.0)
-        modes = [m for m, _, _ in log]
+        modes = [m for m, *_ in log]
         first_push = modes.index(PUSH)
         assert HOLD in modes[:first_push]
         # Holding: never at or above the friction (the joint stays stuck), the way it falls.
-        holds = [t for m, t, _ in log[:first_push] if m == HOLD]
+        holds = [t for m, t, *_ in log[:first_push] if m == HOLD]
         assert max(abs(t) for t in holds) <= qp.hold_nm < hw.model.d_coulomb_nm
         # A body leaning forward (φ > 0) needs τ > 0 (§3.3): the push is that way.
         assert log[first_push][1] == pytest.approx(sign * (qp.hold_nm + qp.pulse_nm))
@@ -114,15 +114,17 @@ def test_pushes_leave_the_stuck_robot_near_balance_and_keep_station_quietly(
     """Noise-free stick–slip model: the law alone keeps it up, within the band, quiet."""
     cfg = quiet_cfg(hw)
     qp = QuietParams.from_config(cfg)
-    q, log, plant = run_quiet(hw, 5e-5, 30.0)
-    modes = [m for m, _, _ in log]
+    _, log, plant = run_quiet(hw, 5e-5, 30.0)
+    modes = [m for m, *_ in log]
     assert OFF not in modes[round(0.5 * hw.control.rate_hz) :], "handed back to the law"
     pushes = sum(1 for a, b in itertools.pairwise(modes) if b == PUSH and a != PUSH)
     assert 10 <= pushes <= 120  # corrections every 0.25–3 s, not a buzz
-    pos_m = [abs(x) * hw.model.r_ball_m for _, _, x in log]
+    pos_m = [abs(x) * hw.model.r_ball_m for _, _, x, _ in log]
     assert max(pos_m) <= qp.exit_band_m
-    assert abs(plant.phi) < 0.01 and abs(q.u) < 3.0 * qp.trigger_radps
-    cur = [t / hw.limits.torque_per_amp_nm for _, t, _ in log[1000:]]
+    # The stuck robot's unstable mode stays within a few triggers (late fires: 3×).
+    assert abs(plant.phi) < 0.01
+    assert max(abs(u) for *_, u in log[500:]) < 4.0 * qp.trigger_radps
+    cur = [t / hw.limits.torque_per_amp_nm for _, t, *_ in log[1000:]]
     assert current_noise_rms_a(cur, hw.control.rate_hz) < 0.2
 
 

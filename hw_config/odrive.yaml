@@ -100,8 +100,7 @@ can:
   ids:                      # 11-bit; lower id = higher priority. Defaults = ballbot.dbc
     ESTOP: 0x001
     SYNC: 0x080
-    DRIVE_X_CMD: 0x101
-    DRIVE_Y_CMD: 0x102
+    DRIVE_CMD: 0x101        # the x and y drives' group command
     DRIVE_Z_CMD: 0x103      # the yaw drive's frames: scheduled only with drive.yaw
     IMU_ANGLES: 0x181
     IMU_RATES: 0x182

@@ -25,6 +25,16 @@ Semantics (``tests/protocol/test_codec.py`` proves them equal to cantools):
   ``raw * scale + offset``. A frame whose length is not the message's DLC (or that is
   not bytes-like) raises :class:`ProtocolError`; a bad CRC does not raise, it is
   reported as ``crc_ok = False`` for the E2E classification (:mod:`.e2e`).
+
+Implicit sender (docs/DESIGN.md §4.6): a message whose DBC header has no ``Sender``
+signal carries only CRC and Counter (bits 0..11; the payload may start at bit 12). Its
+sender's 4-bit node id is folded into the CRC instead of sent — one more CRC byte after
+the data ID (AUTOSAR E2E "implicit data ID"): ``encode(counter, sender, ...)`` keeps its
+signature, and ``decode(data, sender)`` checks the CRC against ``sender`` (default: the
+node id bound by :meth:`Codec.bind_nodes` for the message's one DBC sender) and returns it
+in the ``sender`` slot. A frame from another node fails the CRC whatever its payload
+(the register after the sender byte differs, and every later CRC step is a bijection);
+:meth:`MessageCodec.sender_of` tells who did send it (off the hot path, diagnostics).
 """
 
 from __future__ import annotations
@@ -50,6 +60,7 @@ if TYPE_CHECKING:
 
 # Header layout (docs/ARCHITECTURE.md): name → (start bit, length)
 _HEADER_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4), "Sender": (12, 4)}
+_IMPLICIT_HEADER_BITS = 12  # CRC + Counter: where an implicit-sender payload may start
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +119,7 @@ class MessageCodec:
         senders: tuple[str, ...],
         receivers: tuple[str, ...],
         comment: str | None,
+        implicit_sender: bool = False,
     ) -> None:
         self.name = name
         self.frame_id = frame_id
@@ -121,20 +133,57 @@ class MessageCodec:
         self.receivers = receivers
         self.comment = comment
         self.crc_start = _crc.e2e_start(data_id)
+        # True: no Sender nibble on the wire; the sender's node id is folded into the CRC
+        self.implicit_sender = implicit_sender
+        self.sender_id: int | None = None  # implicit: the bound default sender (bind_sender)
         self.encode, self.decode, self.source = _generate(self)
+
+    def bind_sender(self, node_id: int) -> None:
+        """Implicit sender: ``decode`` checks against ``node_id`` unless told otherwise."""
+        if not self.implicit_sender:
+            return
+        if not 0 <= node_id <= 15:
+            raise ProtocolError(f"{self.name}: node id must be 0..15, got {node_id}")
+        self.sender_id = node_id
+        self.encode, self.decode, self.source = _generate(self)
+
+    def _start(self, sender: int | None) -> int:
+        """CRC register before payload byte 1 (the sender folded in when implicit)."""
+        if not self.implicit_sender:
+            return self.crc_start
+        if sender is None:
+            sender = self.sender_id
+        if sender is None:
+            raise ProtocolError(f"{self.name}: implicit sender: which node sent it?")
+        return _crc.TABLE[self.crc_start ^ (sender & 0xF)]
+
+    def sender_of(self, data: bytes | bytearray, candidates: Any) -> int | None:
+        """The first node id of ``candidates`` whose CRC ``data`` carries (implicit sender),
+        the Sender nibble if the CRC is valid (explicit), else None. Diagnostics only."""
+        if len(data) != self.dlc:
+            return None
+        if not self.implicit_sender:
+            if self.crc(data) != data[0]:
+                return None
+            return data[1] >> 4
+        for node_id in candidates:
+            if _crc.crc8_update(self._start(node_id), data[1 : self.dlc]) ^ _crc.XOROUT == data[0]:
+                return int(node_id)
+        return None
 
     def __repr__(self) -> str:
         return f"MessageCodec({self.name}, id=0x{self.frame_id:03X}, dlc={self.dlc})"
 
     # -- helpers off the hot path (fault injection, tools, tests) -------------------------
 
-    def decode_array(self, frames: Any) -> tuple[Any, ...]:
+    def decode_array(self, frames: Any, sender: int | None = None) -> tuple[Any, ...]:
         """:meth:`decode` of many frames at once (off the loop thread: the run recorder).
 
         ``frames``: uint8 array (N, dlc). Returns arrays in ``decode``'s order —
         ``crc_ok`` (bool), ``counter``, ``sender``, then each payload signal (int64 for
         integer signals, float64 ``raw * scale + offset`` else): element i equals
-        ``decode(frames[i])`` (tests/protocol/test_codec_array.py).
+        ``decode(frames[i])`` (tests/protocol/test_codec_array.py). ``sender``: the node
+        an implicit-sender message is checked against (default: the bound one).
         """
         import numpy as np
 
@@ -142,7 +191,7 @@ class MessageCodec:
         if a.ndim != 2 or a.shape[1] != self.dlc:
             raise ProtocolError(f"{self.name}: expected frames of shape (N, {self.dlc})")
         table = np.array(_crc.TABLE, dtype=np.uint8)
-        reg = np.full(len(a), self.crc_start, dtype=np.uint8)
+        reg = np.full(len(a), self._start(sender), dtype=np.uint8)
         for j in range(1, self.dlc):
             reg = table[reg ^ a[:, j]]
         crc_ok = (reg ^ np.uint8(_crc.XOROUT)) == a[:, 0]
@@ -158,8 +207,13 @@ class MessageCodec:
             return raw
 
         out: list[Any] = [crc_ok]
-        for name in ("Counter", "Sender"):
-            start, length = _HEADER_LAYOUT[name]
+        start, length = _HEADER_LAYOUT["Counter"]
+        out.append(field(start, length, False))
+        if self.implicit_sender:
+            who = self.sender_id if sender is None else sender
+            out.append(np.full(len(a), who, dtype=np.int64))
+        else:
+            start, length = _HEADER_LAYOUT["Sender"]
             out.append(field(start, length, False))
         for s in self.signals:
             raw = field(s.start_bit, s.length_bits, s.signed)
@@ -171,15 +225,16 @@ class MessageCodec:
                 out.append(raw * s.scale + s.offset)
         return tuple(out)
 
-    def crc(self, data: bytes | bytearray) -> int:
-        """The E2E CRC that byte 0 of ``data`` should hold."""
-        return _crc.e2e_crc(self.data_id, data[1 : self.dlc])
+    def crc(self, data: bytes | bytearray, sender: int | None = None) -> int:
+        """The E2E CRC that byte 0 of ``data`` should hold (implicit: from ``sender``,
+        default the bound one)."""
+        return _crc.crc8_update(self._start(sender), data[1 : self.dlc]) ^ _crc.XOROUT
 
-    def with_crc(self, data: bytes | bytearray) -> bytes:
+    def with_crc(self, data: bytes | bytearray, sender: int | None = None) -> bytes:
         """``data`` with byte 0 set to its correct CRC (e.g. after tampering with it)."""
         if len(data) != self.dlc:
             raise ProtocolError(self._dlc_problem(data))
-        return bytes((self.crc(data),)) + bytes(data[1:])
+        return bytes((self.crc(data, sender),)) + bytes(data[1:])
 
     def encode_raw(self, counter: int, sender: int, *raw: int) -> bytes:
         """Pack raw integers (no scaling, no saturation; masked to the field) with a valid CRC.
@@ -191,10 +246,12 @@ class MessageCodec:
             raise ProtocolError(
                 f"{self.name}: expected {len(self.signals)} raw values, got {len(raw)}"
             )
-        v = (counter & 0xF) << 8 | (sender & 0xF) << 12
+        v = (counter & 0xF) << 8
+        if not self.implicit_sender:
+            v |= (sender & 0xF) << 12
         for s, r in zip(self.signals, raw, strict=True):
             v |= (int(r) & ((1 << s.length_bits) - 1)) << s.start_bit
-        return self.with_crc(v.to_bytes(self.dlc, "little"))
+        return self.with_crc(v.to_bytes(self.dlc, "little"), sender)
 
     def message(self, data: bytes | bytearray, timestamp: float = 0.0) -> can.Message:
         """A python-can frame of this message carrying ``data``."""
@@ -246,6 +303,15 @@ class Codec:
     def __len__(self) -> int:
         return len(self.messages)
 
+    def bind_nodes(self, nodes: Mapping[str, int]) -> None:
+        """Bind the node ids (``can.nodes``: name → id) of the implicit-sender messages'
+        DBC senders: their ``decode`` then checks the CRC against that node by default."""
+        for mc in self.messages:
+            if mc.implicit_sender:
+                node = mc.senders[0].lower()
+                if node in nodes:
+                    mc.bind_sender(nodes[node])
+
     @property
     def schedule(self) -> Schedule:
         """The cycle schedule of this DBC (:mod:`.schedule`), derived once."""
@@ -267,12 +333,19 @@ class Codec:
                     cfg.source, f"can.ids.{name}", f"no message {name!r} in {path.name}"
                 )
         codec = cls._build(db, path, cfg.can.ids)
+        codec.bind_nodes(cfg.can.nodes)
         codec.optional_nodes = frozenset((YAW_DRIVE,)) if cfg.drive.yaw else frozenset()
         return codec
 
     @classmethod
-    def from_dbc(cls, path: str | Path, ids: Mapping[str, int] | None = None) -> Codec:
-        """Load a DBC; ``ids`` (message name → CAN id) override the DBC's frame ids."""
+    def from_dbc(
+        cls,
+        path: str | Path,
+        ids: Mapping[str, int] | None = None,
+        nodes: Mapping[str, int] | None = None,
+    ) -> Codec:
+        """Load a DBC; ``ids`` (message name → CAN id) override the DBC's frame ids,
+        ``nodes`` (node name → id, ``can.nodes``) are bound (:meth:`bind_nodes`)."""
         p = Path(path)
         if not p.is_file():
             raise ProtocolError(f"{p}: DBC file not found")
@@ -281,7 +354,10 @@ class Codec:
         for name in ids or {}:
             if name not in names:
                 raise ProtocolError(f"{p}: ids: no message named {name!r}")
-        return cls._build(db, p, ids or {})
+        codec = cls._build(db, p, ids or {})
+        if nodes:
+            codec.bind_nodes(nodes)
+        return codec
 
     @classmethod
     def _build(cls, db: Any, path: Path, ids: Mapping[str, int]) -> Codec:
@@ -347,7 +423,13 @@ def _message_codec(path: Path, m: Any) -> MessageCodec:
         raise ProtocolError(f"{where}: E2EDataID must be 0..65535, got {data_id}")
 
     by_name = {s.name: s for s in m.signals}
+    # No Sender signal: the sender is implicit, folded into the CRC (module docstring).
+    implicit = "Sender" not in by_name
+    if implicit and len(m.senders) != 1:
+        raise ProtocolError(f"{where}: an implicit-sender message needs exactly one sender")
     for name, (start, length) in _HEADER_LAYOUT.items():
+        if implicit and name == "Sender":
+            continue
         s = by_name.get(name)
         if (
             s is None
@@ -371,10 +453,11 @@ def _message_codec(path: Path, m: Any) -> MessageCodec:
             raise ProtocolError(f"{sw}: only little-endian (Intel, @1) signals are supported")
         if s.is_float:
             raise ProtocolError(f"{sw}: IEEE float signals are not supported")
-        if s.start < 16 or s.start + s.length > 8 * m.length:
+        first = _IMPLICIT_HEADER_BITS if implicit else 16
+        if s.start < first or s.start + s.length > 8 * m.length:
             raise ProtocolError(
                 f"{sw}: bits {s.start}..{s.start + s.length - 1} must lie in the payload"
-                f" (bits 16..{8 * m.length - 1} of a {m.length}-byte frame)"
+                f" (bits {first}..{8 * m.length - 1} of a {m.length}-byte frame)"
             )
         if not s.scale > 0:
             raise ProtocolError(f"{sw}: scale must be positive, got {s.scale}")
@@ -392,6 +475,7 @@ def _message_codec(path: Path, m: Any) -> MessageCodec:
         senders=tuple(m.senders),
         receivers=tuple(sorted(m.receivers)),
         comment=m.comment,
+        implicit_sender=implicit,
     )
 
 
@@ -505,7 +589,10 @@ def _layout(dlc: int, bits: list[_Bits]) -> list[_Field]:
 def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tuple[Any, ...]], str]:
     """Source of ``encode``/``decode`` for one message, compiled once."""
     dlc = mc.dlc
-    bits = [_Bits("crc", 0, 8, False), _Bits("counter", 8, 4, False), _Bits("sender", 12, 4, False)]
+    implicit = mc.implicit_sender
+    bits = [_Bits("crc", 0, 8, False), _Bits("counter", 8, 4, False)]
+    if not implicit:
+        bits.append(_Bits("sender", 12, 4, False))
     bits += [_Bits(str(i), s.start_bit, s.length_bits, s.signed) for i, s in enumerate(mc.signals)]
     fields = _layout(dlc, bits)
     fmt = "<"
@@ -569,10 +656,11 @@ def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tup
             )
     enc.append("    except (TypeError, ValueError, OverflowError):")
     enc.append(f"        raise _ProtocolError(_mc._encode_problem(({params},))) from None")
-    reg = str(mc.crc_start)
+    # implicit sender: its node id is one more CRC byte after the data ID (not sent)
+    reg = f"_T[{mc.crc_start} ^ (sender & 15)]" if implicit else str(mc.crc_start)
     for byte in range(1, dlc):
         table = "_TX" if byte == dlc - 1 else "_T"
-        enc.append(f"    c = {table}[{reg} ^ {byte_expr[byte]}]")
+        enc.append(f"    c = {table}[{reg} ^ {byte_expr.get(byte, '0')}]")
         reg = "c"
     enc.append(f"    return _pack({', '.join(pack_args)})")
 
@@ -605,20 +693,26 @@ def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tup
                 half = 1 << (b.length_bits - 1)
                 expr = f"(({expr} ^ {half}) - {half})"  # two's complement sign extension
             value_of[b.key] = expr
+    if not implicit:
+        signature = "data"
+    elif mc.sender_id is None:
+        signature = "data, sender"  # unbound: the caller names the node checked against
+    else:
+        signature = f"data, sender={mc.sender_id}"
     dec = [
-        "def decode(data):",
+        f"def decode({signature}):",
         "    try:",
         f"        {', '.join(targets)}, = _unpack(data)",
         "    except (_StructError, TypeError):",
         "        raise _ProtocolError(_mc._dlc_problem(data)) from None",
         *run_lines,
     ]
-    reg = str(mc.crc_start)
+    reg = f"_T[{mc.crc_start} ^ (sender & 15)]" if implicit else str(mc.crc_start)
     for byte in range(1, dlc):
         table = "_TX" if byte == dlc - 1 else "_T"
         dec.append(f"    c = {table}[{reg} ^ data[{byte}]]")
         reg = "c"
-    out = ["c == crc", value_of["counter"], value_of["sender"]]
+    out = ["c == crc", value_of["counter"], "sender" if implicit else value_of["sender"]]
     for i, s in enumerate(mc.signals):
         raw = value_of[str(i)]
         if s.is_integer:

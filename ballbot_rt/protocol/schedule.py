@@ -56,8 +56,7 @@ ROLE_NAMES: Mapping[str, str] = {
     "imu_rates": "IMU_RATES",
     "drive_x_status": "DRIVE_X_STATUS",
     "drive_y_status": "DRIVE_Y_STATUS",
-    "drive_x_cmd": "DRIVE_X_CMD",
-    "drive_y_cmd": "DRIVE_Y_CMD",
+    "drive_cmd": "DRIVE_CMD",  # the x and y drives' group command (docs/DESIGN.md §4.6)
 }
 
 
@@ -74,7 +73,12 @@ MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
     "drive_x": ("Position", "Velocity"),
     "drive_y": ("Position", "Velocity"),
 }
-COMMAND_MESSAGES: tuple[str, str] = (ROLE_NAMES["drive_x_cmd"], ROLE_NAMES["drive_y_cmd"])
+COMMAND_MESSAGES: tuple[str, ...] = (ROLE_NAMES["drive_cmd"],)
+#: The signal of a command that all its drives receive; every other signal of it is the
+#: current of the one drive that receives it (DBC signal receivers: a drive's field).
+COMMAND_ENABLE_SIGNAL = "Enable"
+#: The drives in axis order (x, y; the yaw drive last when scheduled).
+DRIVE_NODES: tuple[str, ...] = ("drive_x", "drive_y")
 #: The cyclic answers to each SYNC, in frame-id order (checked against the DBC).
 ANSWER_MESSAGES: tuple[str, ...] = tuple(
     ROLE_NAMES[r] for r in ("imu_angles", "imu_rates", "drive_x_status", "drive_y_status")
@@ -157,7 +161,10 @@ class Schedule:
     answers: tuple[str, ...]  # cyclic answers to each SYNC, in the DBC's frame-id order
     answer_nodes: tuple[str, ...]  # the node sending each answer (DBC senders)
     commands: tuple[str, ...]  # the controller's per-cycle drive commands
-    command_nodes: tuple[str, ...]  # the drive each command is for (DBC receivers)
+    command_nodes: tuple[str, ...]  # the drives, in axis order (x, y[, yaw])
+    # per drive (axis order): (command message, index of its current among the payload
+    # signals, index of the Enable signal) — a drive's field (DBC signal receivers)
+    command_fields: tuple[tuple[str, int, int], ...]
     heartbeats: Mapping[str, str]  # node → its heartbeat message
     senders: Mapping[str, str]  # message → its (single) sender node; ESTOP: any
     roles: Mapping[str, str]  # ROLE_NAMES, validated
@@ -243,12 +250,27 @@ class Schedule:
             missing = set(measurements[node]) - answer_signals
             if missing:
                 raise bad(f"node {node}'s answers lack the signals {sorted(missing)}")
-        command_nodes = []
+        command_nodes: list[str] = []
+        command_fields: list[tuple[str, int, int]] = []
         for m in commands:
-            drives = [_node(r) for r in m.receivers]
-            if len(drives) != 1:
-                raise bad(f"{m.name} must have exactly one receiver, has {list(m.receivers)}")
-            command_nodes.append(drives[0])
+            drives = {_node(r) for r in m.receivers}
+            dbc_signals = {s.name: s for s in codec.database.get_message_by_name(m.name).signals}
+            if COMMAND_ENABLE_SIGNAL not in m.signal_names:
+                raise bad(f"{m.name} has no signal {COMMAND_ENABLE_SIGNAL}")
+            enable = m.signal_names.index(COMMAND_ENABLE_SIGNAL)
+            if {_node(r) for r in dbc_signals[COMMAND_ENABLE_SIGNAL].receivers} != drives:
+                raise bad(f"{m.name}.{COMMAND_ENABLE_SIGNAL} must reach all its drives")
+            for i, name in enumerate(m.signal_names):
+                if i == enable:
+                    continue
+                receivers = [_node(r) for r in dbc_signals[name].receivers]
+                if len(receivers) != 1:
+                    raise bad(f"{m.name}.{name} must have exactly one receiver (its drive)")
+                command_nodes.append(receivers[0])
+                command_fields.append((m.name, i, enable))
+        expected_nodes = DRIVE_NODES + tuple(enabled)
+        if tuple(command_nodes) != expected_nodes:
+            raise bad(f"the commands drive {command_nodes}, expected {list(expected_nodes)}")
         return cls(
             period_ms=period_ms,
             sync=sync.name,
@@ -257,6 +279,7 @@ class Schedule:
             answer_nodes=tuple(senders[n] for n in answer_names),
             commands=command_names,
             command_nodes=tuple(command_nodes),
+            command_fields=tuple(command_fields),
             heartbeats=heartbeats,
             senders=senders,
             roles=dict(ROLE_NAMES),

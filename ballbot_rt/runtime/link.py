@@ -2,12 +2,15 @@
 
 Per cycle k: :meth:`ControllerLink.send_sync` (counter k mod 16) → the IMU and drives
 answer → :meth:`collect` / :meth:`drain` receive and classify the frames into the reused
-:class:`CycleFrames` → the loop computes → :meth:`send_commands` (``DRIVE_*_CMD`` with the
-same counter). Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
+:class:`CycleFrames` → the loop computes → :meth:`send_commands` (the group command
+``DRIVE_CMD`` of the x and y drives, ``DRIVE_Z_CMD`` with the yaw drive; same counter). Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
 
 Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATUS``):
 
-1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted;
+1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted.
+   A drive status carries its sender implicitly (in the CRC, docs/DESIGN.md §4.6): a frame
+   whose CRC fails is tried against the other configured node ids (error path only) and,
+   if one matches, it is a valid frame of that node, classified in step 2;
 2. sender — the configured node id, else ``wrong_sender`` (our own id: ``foreign``);
 3. counter against the stream's last accepted one (:class:`E2EReceiver`, profile 1) — a
    REPEATED counter is a frozen/stale stream;
@@ -15,12 +18,14 @@ Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATU
    SYNC is fresh; one answering an earlier SYNC arrived late (counted in ``frames_late``)
    and is stale data.
 
-A frame is *fresh* (used for control) when 1–4 pass. The echo proves freshness, so when
+A frame is *fresh* (used for control) when 1–4 pass. A drive's Position is the encoder
+count modulo 2^12 (the DBC field's width): each fresh one is unwrapped against the last
+(the shortest way round; §4.6 bounds ball speed × gap so that this is unambiguous). The echo proves freshness, so when
 the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
 ``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
 re-synchronised on that frame instead of being rejected forever.
 
-Any frame on an id only this controller sends (SYNC, DRIVE_*_CMD, our heartbeat), or any
+Any frame on an id only this controller sends (SYNC, DRIVE_CMD, DRIVE_Z_CMD, our heartbeat), or any
 frame carrying our sender id, means another node is acting as the controller
 (``foreign``). Only when the bus hands back our own frames (``receive_own_messages``
 on) are frames with ``is_rx`` False skipped as ours: python-can's socketcan backend sets
@@ -41,6 +46,7 @@ from typing import Any
 import can
 
 from ..config import HwConfig
+from ..errors import ProtocolError
 from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
@@ -226,14 +232,32 @@ class ControllerLink:
         self._fault_first = _HEADER_VALUES + status_signals.index(FAULT_SIGNALS[0])
 
         self._sync = codec[sched.sync]
-        self._cmd_x = codec[sched.commands[0]]
-        self._cmd_y = codec[sched.commands[1]]
-        self._cmd_z = codec[sched.commands[2]] if self.has_yaw_drive else None
+        # The group command: encode(counter, sender, current_x, current_y, enable); the yaw
+        # drive's: encode(counter, sender, current_z, enable) — check the DBC agrees.
+        self._cmd = codec[sched.commands[0]]
+        self._cmd_z = codec[sched.commands[1]] if self.has_yaw_drive else None
+        layout = [(self._cmd.name, 0, 2), (self._cmd.name, 1, 2)]
+        if self._cmd_z is not None:
+            layout.append((self._cmd_z.name, 0, 1))
+        if list(sched.command_fields) != layout or len(self._cmd.signals) != 3:
+            raise ProtocolError(
+                f"{codec.dbc_path}: the drive commands' fields are {list(sched.command_fields)},"
+                f" the link sends {layout}"
+            )
+        self._node_ids = tuple(sorted(set(nodes.values())))  # who an implicit frame may be from
+        # Position unwrapping (docs/DESIGN.md §4.6): the field's modulus, per drive the last
+        # raw count and the unwrapped count (starting at 0: the first sample is its own value)
+        pos_bits = next(
+            s.length_bits for s in codec[sched.answers[_K_DRIVE_X]].signals if s.name == "Position"
+        )
+        self._pos_half = 1 << (pos_bits - 1)
+        self._pos_mask = (1 << pos_bits) - 1
+        self._pos_raw = [0, 0, 0]
+        self._pos_counts = [0, 0, 0]
         self._hb = codec[sched.heartbeats[CONTROLLER]]
         self._estop = estop
         self._msg_sync = self._sync.message(bytes(self._sync.dlc))
-        self._msg_cmd_x = self._cmd_x.message(bytes(self._cmd_x.dlc))
-        self._msg_cmd_y = self._cmd_y.message(bytes(self._cmd_y.dlc))
+        self._msg_cmd = self._cmd.message(bytes(self._cmd.dlc))
         cz = self._cmd_z
         self._msg_cmd_z = cz.message(bytes(cz.dlc)) if cz is not None else None
         self._msg_hb = self._hb.message(bytes(self._hb.dlc))
@@ -336,8 +360,7 @@ class ControllerLink:
             return
         en = 1 if enable else 0
         c = self.sync_counter
-        self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
-        self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
+        self._put(self._msg_cmd, self._cmd.encode(c, self.node_id, current_x_a, current_y_a, en))
         if self._cmd_z is not None:
             self._put(self._msg_cmd_z, self._cmd_z.encode(c, self.node_id, current_z_a, en))
 
@@ -366,6 +389,16 @@ class ControllerLink:
             self.tx_errors_total += 1
 
     # --- receiving ------------------------------------------------------------------------
+
+    def _unwrap(self, axis: int, raw: int) -> int:
+        """The drive's encoder count from its wrapped Position: the step since the last
+        fresh one, taken the shortest way round the field's 2^n counts (§4.6)."""
+        half = self._pos_half
+        step = ((raw - self._pos_raw[axis] + half) & self._pos_mask) - half
+        self._pos_raw[axis] = raw
+        counts = self._pos_counts[axis] + step
+        self._pos_counts[axis] = counts
+        return counts
 
     def drain(self) -> None:
         """Handle every frame already queued (lockstep: after ``robot.poll()``)."""
@@ -419,11 +452,16 @@ class ControllerLink:
             f.crc_errors += 1
             self.crc_errors_total += 1
             return
-        if not values[0]:
-            f.crc_errors += 1
-            self.crc_errors_total += 1
-            return
-        sender = values[2]
+        if values[0]:
+            sender = values[2]
+        else:
+            # implicit sender: a valid frame of another node fails our CRC (error path)
+            who = mc.sender_of(msg.data, self._node_ids) if mc.implicit_sender else None
+            if who is None:
+                f.crc_errors += 1
+                self.crc_errors_total += 1
+                return
+            sender = who
         if kind == _K_OWN or sender == self.node_id:
             # mutate: equivalent[0 → 1; < → <=] — no dispatched id is 0x000: same frame named
             if f.foreign_id < 0:
@@ -463,17 +501,17 @@ class ControllerLink:
                 f.dphi_y = values[4] * _DEG
                 f.dyaw = values[5] * _DEG
             elif kind == _K_DRIVE_X:
-                f.theta_x = values[3] * self._counts_to_rad
+                f.theta_x = self._unwrap(0, values[3]) * self._counts_to_rad
                 f.dtheta_x = values[4]
                 f.drive_state_x = values[5]
                 f.fault_bits_x = fold_fault_values(values, self._fault_first)
             elif kind == _K_DRIVE_Y:
-                f.theta_y = values[3] * self._counts_to_rad
+                f.theta_y = self._unwrap(1, values[3]) * self._counts_to_rad
                 f.dtheta_y = values[4]
                 f.drive_state_y = values[5]
                 f.fault_bits_y = fold_fault_values(values, self._fault_first)
             else:
-                f.theta_z = values[3] * self._counts_to_rad
+                f.theta_z = self._unwrap(2, values[3]) * self._counts_to_rad
                 f.dtheta_z = values[4]
                 f.drive_state_z = values[5]
                 f.fault_bits_z = fold_fault_values(values, self._fault_first)

@@ -8,12 +8,14 @@ Protocol (docs/ARCHITECTURE.md, hw_config/ballbot.dbc). Per SYNC from the contro
    time: to the wall-clock time since the first SYNC);
 2. runs the drives' checks (watchdog, fall, injected drive faults);
 3. answers ``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_X_STATUS``, ``DRIVE_Y_STATUS``, each
-   echoing the SYNC counter with its node's Sender id and a valid E2E CRC;
+   echoing the SYNC counter with a valid E2E CRC (over its node id: the drive status
+   carries it implicitly, the IMU frames as the Sender nibble; docs/DESIGN.md §4.6);
 4. sends the heartbeats that are due (every ``can.heartbeat_period_s``; lockstep: in
    simulated time, real time: on the monotonic clock).
 
-``DRIVE_*_CMD`` is applied only with a valid CRC, the controller's Sender and the counter
-of the last SYNC; anything else is counted in :attr:`SimulatedRobot.stats` and dropped.
+``DRIVE_CMD`` (the x and y drives' group command: each drive takes its own field) and
+``DRIVE_Z_CMD`` are applied only with a valid CRC over the controller's node id and the
+counter of the last SYNC; anything else is counted in :attr:`SimulatedRobot.stats` and dropped.
 **Latency** (docs/DESIGN.md §4.7): a drive applies a command when it arrives. In real time
 that is when the frame is received. In lockstep the frame is handled at the SYNC instant
 t_k (one thread, program order), so its current is applied ``sim.command_delay_s`` later,
@@ -33,7 +35,7 @@ Heartbeats before that report PRE_OPERATIONAL (real time only; lockstep time doe
 run before the first SYNC).
 
 Sensors: IMU = :class:`~.plant.ImuModel` (noise, bias, latency), pitch = φ_x, roll = φ_y;
-drive position = encoder counts of θ (floor, 24-bit wrap), velocity = θ̇ of the plant.
+drive position = encoder counts of θ (floor, wrapped at the Position field's 12 bits), velocity = θ̇ of the plant.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ from ..protocol.constants import (
     NodeState,
     fault_bits,
 )
-from ..protocol.schedule import CONTROLLER, counter_delta
+from ..protocol.schedule import COMMAND_ENABLE_SIGNAL, CONTROLLER, counter_delta
 from . import faults as _faults
 from .backend import PlantBackend, make_plant
 from .faults import Fault
@@ -188,7 +190,15 @@ class SimulatedRobot:
         pos_bits = next(s.length_bits for s in self._m_status[0].signals if s.name == pos_name)
         self._pos_half = 1 << (pos_bits - 1)
         self._pos_mod = 1 << pos_bits
-        self._cmd_axis = {mc.frame_id: axis for axis, mc in enumerate(self._m_cmd)}
+        # command frame id → (index in _m_cmd, ((axis, current index, enable index), …)):
+        # each drive takes the current of its own field of a group command (§4.6)
+        fields: dict[str, list[tuple[int, int, int]]] = {}
+        for axis, (name, i_current, i_enable) in enumerate(sched.command_fields):
+            fields.setdefault(name, []).append((axis, i_current, i_enable))
+        self._cmd_axis = {
+            mc.frame_id: (k, tuple(fields[mc.name])) for k, mc in enumerate(self._m_cmd)
+        }
+        self._node_ids = tuple(sorted(set(nodes.values())))
         self._sync_id = self._m_sync.frame_id
         self._estop_id = self._m_estop.frame_id
         # One reusable frame per message we send (python-can copies on send).
@@ -363,7 +373,7 @@ class SimulatedRobot:
         elif fid == self._sync_id:
             self._on_sync(msg.data)
         elif fid in self._cmd_axis:
-            self._on_command(self._cmd_axis[fid], msg.data)
+            self._on_command(*self._cmd_axis[fid], msg.data)
         elif fid == self._estop_id:
             self._on_estop(msg.data)
         else:
@@ -424,24 +434,32 @@ class SimulatedRobot:
             self._heartbeats()
             self._schedule_heartbeat(now)
 
-    def _on_command(self, axis: int, data: bytes | bytearray) -> None:
-        mc = self._m_cmd[axis]
+    def _on_command(
+        self, k: int, axes: tuple[tuple[int, int, int], ...], data: bytes | bytearray
+    ) -> None:
+        mc = self._m_cmd[k]
         try:
-            crc_ok, counter, sender, current_a, enable = mc.decode(data)
+            values = mc.decode(data, self.controller_id)
         except ProtocolError:
             self.stats["undecodable"] += 1
             return
         st = self.stats
+        crc_ok, counter = values[0], values[1]
         if not crc_ok:
-            st["cmd_bad_crc"] += 1
-            return
-        if sender != self.controller_id:
-            st["cmd_bad_sender"] += 1
+            # the controller's node id is in the CRC: another node's frame fails it
+            if mc.sender_of(data, self._node_ids) is not None:
+                st["cmd_bad_sender"] += len(axes)
+            else:
+                st["cmd_bad_crc"] += len(axes)
             return
         if counter != self.sync_counter:
-            st["cmd_bad_counter"] += 1
+            st["cmd_bad_counter"] += len(axes)
             return
-        st["cmd_ok"] += 1
+        for axis, i_current, i_enable in axes:
+            st["cmd_ok"] += 1
+            self._apply_command(axis, values[3 + i_current], values[3 + i_enable])
+
+    def _apply_command(self, axis: int, current_a: float, enable: int) -> None:
         d = self.drives[axis]
         if self.lockstep:
             d.last_valid_s = self.plant.t_s
@@ -837,7 +855,11 @@ class SimulatedRobot:
                 for mc in self._m_cmd:
                     if which in ("both", mc.name.lower()):
                         a = f.args
-                        data = mc.encode(counter, a["sender"], a["current"], a["enable"])
+                        values = [
+                            a["enable"] if n == COMMAND_ENABLE_SIGNAL else a["current"]
+                            for n in mc.signal_names
+                        ]
+                        data = mc.encode(counter, a["sender"], *values)
                         self._transmit(mc.message(data))
             elif f.kind == "flood":
                 n, dlc, fid = f.args["count"], f.args["dlc"], f.args["id"]

@@ -385,6 +385,9 @@ def read_can_log(
 
 
 def _sender(mc: MessageCodec, data: bytes) -> int:
+    if mc.implicit_sender:  # the sender is in the CRC only (docs/DESIGN.md §4.6)
+        who = mc.sender_of(data, range(16))
+        return -1 if who is None else who
     try:
         return int(mc.decode(data)[2])
     except (BallbotError, ValueError, TypeError):  # wrong DLC: not a frame we sent
@@ -396,7 +399,7 @@ def _sender(mc: MessageCodec, data: bytes) -> int:
 
 class ReplayBus:
     """The CAN bus of a replay: recorded frames in, the loop's frames kept (python-can's
-    ``send``/``recv``). A SYNC sent opens the next recorded cycle; the second drive command
+    ``send``/``recv``). A SYNC sent opens the next recorded cycle; the last drive command
     ends it (``on_cycle_end``)."""
 
     def __init__(self, rec: Recording, codec: Codec, on_cycle_end: Any) -> None:
@@ -515,7 +518,8 @@ def compare(rec: Recording, codec: Codec, sent: FrameList, sent_starts: list[int
     n_rec = len(rec.tx_cycle_start) - 1
     n_rep = len(sent_starts) - 1
     sched = codec.schedule
-    cmd_ids = [codec[name].frame_id for name in sched.commands]
+    # (frame id, index of the current in the decoded tuple) of the x and y drives' fields
+    fields = [(codec[name].frame_id, 3 + i) for name, i, _en in sched.command_fields[:2]]
     cur_rec = np.full((n_rec, 2), np.nan)
     cur_rep = np.full((n_rec, 2), np.nan)
     first: Difference | None = None
@@ -528,8 +532,9 @@ def compare(rec: Recording, codec: Codec, sent: FrameList, sent_starts: list[int
         if k < n_rec:
             for frames, out in ((a, cur_rec), (b, cur_rep)):
                 for frame_id, data in frames:
-                    if frame_id in cmd_ids:
-                        out[k, cmd_ids.index(frame_id)] = _current(codec.by_id[frame_id], data)
+                    for axis, (fid, index) in enumerate(fields):
+                        if frame_id == fid:
+                            out[k, axis] = _current(codec.by_id[frame_id], data, index)
         if a != b:
             differing += 1
             if first is None:
@@ -547,10 +552,10 @@ def compare(rec: Recording, codec: Codec, sent: FrameList, sent_starts: list[int
     )
 
 
-def _current(mc: MessageCodec, data: bytes) -> float:
-    """The command's current [A] (its first payload signal, as the link encodes it)."""
+def _current(mc: MessageCodec, data: bytes, index: int) -> float:
+    """A drive's current [A] from a command frame (``index`` in the decoded tuple)."""
     try:
-        return float(mc.decode(data)[3])
+        return float(mc.decode(data)[index])
     except (BallbotError, ValueError, TypeError):
         return math.nan
 

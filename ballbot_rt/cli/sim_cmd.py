@@ -43,7 +43,7 @@ faults (--fault KIND@T[:ARG=VALUE,…], repeatable; T = seconds after the first 
   silent       node=imu|…|all                                   node sends nothing
   drive_fault  node=drive_x|drive_y bit=overcurrent|overtemp|encoder|undervoltage
   nan          node=imu signal=NAME value=max|min|NUMBER        raw limit / value, CRC valid
-  spoof        sender=ID msg=both|drive_x_cmd|drive_y_cmd current=A (|A| ≤ 1000) enable=0|1
+  spoof        sender=ID msg=both|drive_cmd current=A (|A| ≤ 1000) enable=0|1
   flood        id=0x000 count=8 (≤ 1000) dlc=8                  high-priority junk per cycle
   push         torque=30 (|τ| ≤ 10000 N·m) axis=x|y duration=0.1 (≤ 10 s)
                                                                 torque impulse on the body

@@ -46,7 +46,7 @@ from typing import Any
 import can
 
 from ..config import HwConfig
-from ..errors import ProtocolError
+from ..errors import ConfigError, ProtocolError
 from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
@@ -170,6 +170,24 @@ class CycleFrames:
         return self.n_answers - self.fresh_mask.bit_count()
 
 
+def _check_unwrap_bound(cfg: HwConfig, half_counts: int) -> None:
+    """Refuse a config whose fastest plausible ball could move half the wrapping
+    Position's range between two fresh samples (docs/DESIGN.md §4.6)."""
+    s = cfg.safety
+    half_rad = half_counts * _TWO_PI / cfg.drive.encoder_counts_per_rev
+    gap_s = (s.sensor_timeout_cycles + 1) * cfg.control.period_s
+    travel_rad = s.sensor_max_ball_speed_radps * gap_s
+    if travel_rad >= half_rad:
+        raise ConfigError(
+            cfg.source,
+            "safety.sensor_timeout_cycles",
+            f"the drives' Position wraps every {2 * half_counts} counts: at "
+            f"safety.sensor_max_ball_speed_radps = {s.sensor_max_ball_speed_radps:g} the ball "
+            f"turns {travel_rad:.3g} rad in {s.sensor_timeout_cycles + 1} cycles at "
+            f"{cfg.control.rate_hz:g} Hz, not below half the wrap ({half_rad:.3g} rad)",
+        )
+
+
 class ControllerLink:
     """The controller node on one python-can bus handle."""
 
@@ -252,6 +270,8 @@ class ControllerLink:
         )
         self._pos_half = 1 << (pos_bits - 1)
         self._pos_mask = (1 << pos_bits) - 1
+        if self.profile is None:
+            _check_unwrap_bound(cfg, self._pos_half)
         self._pos_raw = [0, 0, 0]
         self._pos_counts = [0, 0, 0]
         self._hb = codec[sched.heartbeats[CONTROLLER]]

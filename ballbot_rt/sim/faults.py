@@ -29,9 +29,10 @@ nan            ``signal`` (all measurements of ``node``, imu) carries ``value``:
                ``min`` = the raw limit of the field (0x7FFF / 0x8000 for int16 — what an
                invalid / "NaN" reading looks like on an integer wire), or a physical
                number; written at byte level, CRC valid
-spoof          every cycle a ``msg`` (both: DRIVE_X_CMD and DRIVE_Y_CMD) from ``sender``
-               (first id not in can.nodes) with the SYNC's counter, valid CRC,
-               ``current`` (limits.max_current_a) and ``enable`` (1)
+spoof          every cycle a ``msg`` (both = drive_cmd: DRIVE_CMD, the x and y drives'
+               group command) from ``sender`` (first id not in can.nodes) with the
+               SYNC's counter, a CRC valid for that sender, ``current`` (every drive's
+               field; limits.max_current_a) and ``enable`` (1)
 flood          every cycle ``count`` (8) junk frames of ``dlc`` (8) bytes on ``id`` (0x000,
                above every protocol id)
 push           external torque ``torque`` N·m (30) on the body about ``axis`` (x) for

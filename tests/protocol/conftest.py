@@ -43,8 +43,14 @@ def codec(hw: HwConfig) -> Codec:
 def e2e_ref(db, crc_ref) -> Callable[[str, bytes], int]:
     """The E2E CRC a frame of message ``name`` must carry, from cantools' attribute."""
 
-    def ref(name: str, data: bytes) -> int:
-        data_id = db.get_message_by_name(name).dbc.attributes["E2EDataID"].value
-        return crc_ref(bytes((data_id & 0xFF, data_id >> 8)) + bytes(data[1:]))
+    def ref(name: str, data: bytes, sender: int | None = None) -> int:
+        m = db.get_message_by_name(name)
+        data_id = m.dbc.attributes["E2EDataID"].value
+        # no Sender signal: the sender's node id is one CRC byte after the data ID (§4.6)
+        implicit = all(s.name != "Sender" for s in m.signals)
+        if implicit and sender is None:
+            raise AssertionError(f"{name}: implicit sender: the reference needs the sender")
+        extra = bytes((sender,)) if implicit else b""
+        return crc_ref(bytes((data_id & 0xFF, data_id >> 8)) + extra + bytes(data[1:]))
 
     return ref

@@ -41,7 +41,7 @@ def test_two_virtual_handles_exchange_a_frame(hw: HwConfig, codec: Codec, virtua
 
 
 def test_filters_pass_only_the_configured_ids(hw: HwConfig, codec: Codec, virtual_channel: str):
-    wanted = {codec["SYNC"].frame_id, codec["DRIVE_X_CMD"].frame_id, codec["ESTOP"].frame_id}
+    wanted = {codec["SYNC"].frame_id, codec["DRIVE_CMD"].frame_id, codec["ESTOP"].frame_id}
     with (
         open_bus(hw.can, interface="virtual", channel=virtual_channel) as tx,
         open_bus(

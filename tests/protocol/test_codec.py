@@ -26,8 +26,7 @@ NAMES = sorted(
     [
         "ESTOP",
         "SYNC",
-        "DRIVE_X_CMD",
-        "DRIVE_Y_CMD",
+        "DRIVE_CMD",
         "DRIVE_Z_CMD",
         "IMU_ANGLES",
         "IMU_RATES",
@@ -48,11 +47,27 @@ def payload_signals(db, name: str) -> list[Any]:
     return [s for s in db.get_message_by_name(name).signals if s.name not in HEADER]
 
 
+def implicit(db, name: str) -> bool:
+    """No Sender signal: the sender is folded into the CRC (docs/DESIGN.md §4.6)."""
+    return all(s.name != "Sender" for s in db.get_message_by_name(name).signals)
+
+
+def header(db, name: str, counter: int, sender: int) -> dict:
+    """The header signals cantools packs for ``name`` (no Sender when implicit)."""
+    h = {"CRC": 0, "Counter": counter}
+    return h if implicit(db, name) else h | {"Sender": sender}
+
+
+def dec(mc, data, sender: int) -> tuple:
+    """``decode`` checked against ``sender`` (passed only where the sender is implicit)."""
+    return mc.decode(data, sender) if mc.implicit_sender else mc.decode(data)
+
+
 def cantools_frame(db, e2e_ref, name: str, counter: int, sender: int, values: dict) -> bytes:
     """The frame as cantools packs it, with the reference E2E CRC in byte 0."""
-    sig = {"CRC": 0, "Counter": counter, "Sender": sender, **values}
+    sig = header(db, name, counter, sender) | values
     unprotected = db.encode_message(name, sig, strict=True)
-    sig["CRC"] = e2e_ref(name, unprotected)
+    sig["CRC"] = e2e_ref(name, unprotected, sender)
     return bytes(db.encode_message(name, sig, strict=True))
 
 
@@ -96,19 +111,20 @@ def test_encode_equals_cantools(codec: Codec, db, e2e_ref, name: str, draw) -> N
 def test_decode_equals_cantools(codec: Codec, db, e2e_ref, name: str, draw) -> None:
     m = db.get_message_by_name(name)
     data = bytearray(draw.draw(st.binary(min_size=m.length, max_size=m.length), label="frame"))
+    sender = draw.draw(st.integers(0, 15), label="sender")
     if draw.draw(st.booleans(), label="valid crc"):
-        data[0] = e2e_ref(name, data)
+        data[0] = e2e_ref(name, data, sender)
     ref = db.decode_message(m.frame_id, bytes(data), decode_choices=False)
     expected = (
-        data[0] == e2e_ref(name, data),
+        data[0] == e2e_ref(name, data, sender),
         ref["Counter"],
-        ref["Sender"],
+        sender if implicit(db, name) else ref["Sender"],
         *(ref[s.name] for s in payload_signals(db, name)),
     )
-    got = codec[name].decode(data)  # python-can hands us bytearrays
+    got = dec(codec[name], data, sender)  # python-can hands us bytearrays
     assert got == expected
     assert [type(v) for v in got] == [type(v) for v in expected]  # plain bool/int/float
-    assert codec[name].decode(bytes(data)) == got
+    assert dec(codec[name], bytes(data), sender) == got
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -118,7 +134,7 @@ def test_round_trip_within_half_a_step(codec: Codec, db, name: str, draw) -> Non
     sigs = payload_signals(db, name)
     values = [draw.draw(physical_values(s), label=s.name) for s in sigs]
     counter = draw.draw(st.integers(0, 10_000), label="counter")
-    crc_ok, c, sender, *decoded = codec[name].decode(codec[name].encode(counter, 9, *values))
+    crc_ok, c, sender, *decoded = dec(codec[name], codec[name].encode(counter, 9, *values), 9)
     assert crc_ok
     assert (c, sender) == (counter % 16, 9)  # the alive counter wraps mod 16
     for s, v, d in zip(sigs, values, decoded, strict=True):
@@ -161,14 +177,11 @@ def test_scaling_limits_and_rounding(codec: Codec, db, e2e_ref, name: str, signa
         assert frame == cantools_frame(db, e2e_ref, name, 5, 3, values), v
     for r in raws:  # decode the raw limits
         raw_values = {x.name: 0 for x in sigs} | {signal: r}
-        data = db.encode_message(
-            name, {"CRC": 0, "Counter": 0, "Sender": 0, **raw_values}, scaling=False
-        )
+        data = db.encode_message(name, header(db, name, 0, 0) | raw_values, scaling=False)
         ref = db.decode_message(db.get_message_by_name(name).frame_id, data, decode_choices=False)
-        assert mc.decode(data)[3 + order.index(signal)] == ref[signal]
-    assert mc.decode(cantools_frame(db, e2e_ref, name, 0, 0, dict(mid, **{signal: s.minimum})))[
-        3 + order.index(signal)
-    ] == pytest.approx(s.minimum)
+        assert dec(mc, data, 0)[3 + order.index(signal)] == ref[signal]
+    frame = cantools_frame(db, e2e_ref, name, 0, 0, dict(mid, **{signal: s.minimum}))
+    assert dec(mc, frame, 0)[3 + order.index(signal)] == pytest.approx(s.minimum)
 
 
 @pytest.mark.parametrize(("name", "signal"), ALL_SIGNALS)
@@ -201,10 +214,14 @@ def test_out_of_range_saturates(codec: Codec, db, e2e_ref, name: str, signal: st
 
 
 def test_current_command_never_wraps_sign(codec: Codec) -> None:
-    mc = codec["DRIVE_X_CMD"]
+    mc = codec["DRIVE_CMD"]
     for amps in (32.768, 40.0, 1e6):
-        assert mc.decode(mc.encode(0, 1, amps, 1))[3] == pytest.approx(32.767)
-        assert mc.decode(mc.encode(0, 1, -amps - 0.001, 1))[3] == pytest.approx(-32.768)
+        assert mc.decode(mc.encode(0, 1, amps, -amps, 1))[3:5] == pytest.approx((32.767, -32.768))
+        assert mc.decode(mc.encode(0, 1, -amps - 0.001, amps, 1))[3:5] == pytest.approx(
+            (-32.768, 32.767)
+        )
+    mc = codec["DRIVE_Z_CMD"]
+    assert mc.decode(mc.encode(0, 1, 40.0, 1))[3] == pytest.approx(32.767)
 
 
 # -- E2E CRC on the wire ----------------------------------------------------------------------
@@ -217,10 +234,63 @@ def test_any_single_bit_flip_fails_the_crc(codec: Codec, db, name: str, draw) ->
     sigs = payload_signals(db, name)
     values = [draw.draw(physical_values(s)) for s in sigs]
     frame = bytearray(codec[name].encode(draw.draw(st.integers(0, 15)), 2, *values))
-    assert codec[name].decode(frame)[0] is True
+    assert dec(codec[name], frame, 2)[0] is True
     bit = draw.draw(st.integers(0, 8 * len(frame) - 1))
     frame[bit // 8] ^= 1 << (bit % 8)
-    assert codec[name].decode(frame)[0] is False
+    assert dec(codec[name], frame, 2)[0] is False
+
+
+IMPLICIT = [n for n in NAMES if n.startswith("DRIVE_")]  # the drive commands and statuses
+
+
+@pytest.mark.parametrize("name", IMPLICIT)
+@settings(max_examples=60, deadline=None)
+@given(draw=st.data())
+def test_implicit_sender_a_frame_of_another_node_fails_the_crc(
+    codec: Codec, db, name: str, draw
+) -> None:
+    """The sender is not on the wire but in the CRC: a frame a node encoded with its own
+    id fails the check against any other id, whatever the payload, and sender_of names it
+    (docs/DESIGN.md §4.6: this replaces the Sender nibble's check)."""
+    mc = codec[name]
+    assert mc.implicit_sender and implicit(db, name)
+    values = [draw.draw(physical_values(s)) for s in payload_signals(db, name)]
+    counter = draw.draw(st.integers(0, 15))
+    real = draw.draw(st.integers(0, 15), label="sender")
+    frame = mc.encode(counter, real, *values)
+    for other in range(16):
+        assert mc.decode(frame, other)[0] is (other == real), other
+    assert mc.sender_of(frame, [s for s in range(16) if s != real]) is None
+    assert mc.sender_of(frame, range(16)) == real
+
+
+def test_implicit_sender_every_raw_payload_every_pair_of_senders(codec: Codec) -> None:
+    """Exhaustively over the payloads of a 12-bit field and all 16 × 15 sender pairs: a
+    frame valid for one sender is never valid for another (the CRC start registers of
+    distinct senders differ and each later CRC step is a bijection)."""
+    mc = codec["DRIVE_X_STATUS"]
+    raw = [0] * len(mc.signals)
+    for pos in range(-2048, 2048, 7):
+        raw[0] = pos
+        for real in range(16):
+            frame = mc.encode_raw(pos & 15, real, *raw)
+            oks = [mc.decode(frame, s)[0] for s in range(16)]
+            assert oks == [s == real for s in range(16)], (pos, real)
+
+
+def test_implicit_sender_unbound_decode_needs_the_sender() -> None:
+    codec = Codec.from_dbc(DBC)
+    mc = codec["DRIVE_X_STATUS"]
+    frame = mc.encode(1, 3, 5, 0.5, 1, 0, 0, 0, 0, 0, 0)
+    with pytest.raises(TypeError):
+        mc.decode(frame)
+    assert mc.decode(frame, 3)[:4] == (True, 1, 3, 5)
+    with pytest.raises(ProtocolError, match="which node sent it"):
+        mc.crc(frame)
+    bound = Codec.from_dbc(DBC, nodes={"drive_x": 3})["DRIVE_X_STATUS"]
+    assert bound.decode(frame)[:4] == (True, 1, 3, 5)
+    assert bound.crc(frame) == frame[0]
+    assert codec["SYNC"].implicit_sender is False
 
 
 def test_frames_of_one_message_fail_the_crc_of_another(codec: Codec) -> None:
@@ -232,7 +302,7 @@ def test_frames_of_one_message_fail_the_crc_of_another(codec: Codec) -> None:
             for counter in range(16):
                 raw = [0] * len(a.signals)
                 frame = a.encode_raw(counter, 1, *raw)
-                assert b.decode(frame)[0] is False, (a.name, b.name)
+                assert dec(b, frame, 1)[0] is False, (a.name, b.name)
 
 
 # -- errors -----------------------------------------------------------------------------------
@@ -243,7 +313,7 @@ def test_wrong_dlc_raises_protocol_error(codec: Codec, name: str) -> None:
     mc = codec[name]
     for n in {0, 1, mc.dlc - 1, mc.dlc + 1, 8} - {mc.dlc}:
         with pytest.raises(ProtocolError, match=rf"{name}.*expected DLC {mc.dlc}, got {n}"):
-            mc.decode(bytes(n))
+            dec(mc, bytes(n), 0)
 
 
 @pytest.mark.parametrize("bad", [None, 5, 1.0, "abcdefgh"])
@@ -285,13 +355,13 @@ def test_encode_raw_and_with_crc(codec: Codec, db, e2e_ref, name: str) -> None:
     mc = codec[name]
     sigs = payload_signals(db, name)
     raw = {s.name: (2 ** (s.length - 1) - 1 if s.is_signed else 2**s.length - 1) for s in sigs}
-    data = db.encode_message(name, {"CRC": 0, "Counter": 7, "Sender": 4, **raw}, scaling=False)
-    expected = bytes((e2e_ref(name, data),)) + bytes(data[1:])
+    data = db.encode_message(name, header(db, name, 7, 4) | raw, scaling=False)
+    expected = bytes((e2e_ref(name, data, 4),)) + bytes(data[1:])
     assert mc.encode_raw(7, 4, *(raw[s.name] for s in sigs)) == expected
     corrupted = bytes((expected[0] ^ 0x5A,)) + expected[1:]
-    assert mc.decode(corrupted)[0] is False
-    assert mc.with_crc(corrupted) == expected
-    assert mc.crc(corrupted) == expected[0]
+    assert dec(mc, corrupted, 4)[0] is False
+    assert mc.with_crc(corrupted, 4) == expected
+    assert mc.crc(corrupted, 4) == expected[0]
     with pytest.raises(ProtocolError):
         mc.encode_raw(7, 4, *([0] * (len(sigs) + 1)))
 
@@ -341,7 +411,7 @@ def test_ids_override(db, e2e_ref) -> None:
     assert codec["SYNC"].frame_id == 0x090
     assert codec.by_id[0x1A1].name == "IMU_ANGLES"
     assert 0x080 not in codec.by_id
-    assert codec["DRIVE_X_CMD"].frame_id == 0x101  # untouched: DBC default
+    assert codec["DRIVE_CMD"].frame_id == 0x101  # untouched: DBC default
     assert codec.database.get_message_by_frame_id(0x090).name == "SYNC"
     # the wire format does not depend on the id
     frame = codec["IMU_ANGLES"].encode(2, 2, 0.5, 0.25, 0.0, 1)
@@ -369,7 +439,7 @@ def test_from_config_errors_name_the_key(hw: HwConfig) -> None:
 
 
 def test_from_config_applies_yaml_ids(hw: HwConfig) -> None:
-    ids = dict(hw.can.ids, DRIVE_X_CMD=0x111, DRIVE_Y_CMD=0x112)
+    ids = dict(hw.can.ids, DRIVE_CMD=0x111, DRIVE_Z_CMD=0x113)
     cfg = dataclasses.replace(hw, can=dataclasses.replace(hw.can, ids=ids))
     codec = Codec.from_config(cfg)
     assert {mc.name: mc.frame_id for mc in codec} == ids

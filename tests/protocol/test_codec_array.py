@@ -35,11 +35,14 @@ def test_decode_array_equals_decode_for_every_message(codec: Codec) -> None:
     rng = np.random.default_rng(12)
     for mc in codec:
         frames = _frames(codec, mc, rng)
-        got = mc.decode_array(frames)
+        # implicit sender (docs/DESIGN.md §4.6): checked against the bound node, or a given one
+        sender = None if not mc.implicit_sender or mc.sender_id is not None else 5
+        got = mc.decode_array(frames, sender)
         assert len(got) == 3 + len(mc.signals)
         assert got[0].any() and not got[0].all(), mc.name  # both CRC outcomes seen
         for i, row in enumerate(frames):
-            expected = mc.decode(row.tobytes())
+            data = row.tobytes()
+            expected = mc.decode(data) if sender is None else mc.decode(data, sender)
             actual = tuple(col[i].item() for col in got)
             assert actual == expected, (mc.name, i)
             assert [type(a) for a in actual[1:]] == [type(e) for e in expected[1:]], mc.name

@@ -36,32 +36,42 @@ SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
         },
     ),
 }
-for _axis in "XYZ":  # Z: the optional yaw drive (docs/DESIGN.md §8.8)
-    SPEC[f"DRIVE_{_axis}_CMD"] = (
-        5,
-        {"Current": (16, 16, True, 0.001, "A"), "Enable": (32, 1, False, 1, "")},
-    )
+# The drive frames carry their sender implicitly (in the CRC, docs/DESIGN.md §4.6): no
+# Sender nibble, the payload starts at bit 12.
+SPEC["DRIVE_CMD"] = (  # the x and y drives' group command
+    6,
+    {
+        "CurrentX": (12, 16, True, 0.001, "A"),
+        "CurrentY": (28, 16, True, 0.001, "A"),
+        "Enable": (44, 1, False, 1, ""),
+    },
+)
+SPEC["DRIVE_Z_CMD"] = (  # the optional yaw drive (docs/DESIGN.md §8.8)
+    4,
+    {"Current": (12, 16, True, 0.001, "A"), "Enable": (28, 1, False, 1, "")},
+)
+for _axis in "XYZ":
     SPEC[f"DRIVE_{_axis}_STATUS"] = (
-        8,
+        6,
         {
-            "Position": (16, 24, True, 1, "counts"),
-            "Velocity": (40, 16, True, 0.001, "rad/s"),
-            "DriveState": (56, 2, False, 1, ""),
-            "FaultOvercurrent": (58, 1, False, 1, ""),
-            "FaultOvertemp": (59, 1, False, 1, ""),
-            "FaultEncoder": (60, 1, False, 1, ""),
-            "FaultWatchdog": (61, 1, False, 1, ""),
-            "FaultEstop": (62, 1, False, 1, ""),
-            "FaultUndervoltage": (63, 1, False, 1, ""),
+            "Position": (12, 12, True, 1, "counts"),  # wraps: the controller unwraps it
+            "Velocity": (24, 16, True, 0.001, "rad/s"),
+            "DriveState": (40, 2, False, 1, ""),
+            "FaultOvercurrent": (42, 1, False, 1, ""),
+            "FaultOvertemp": (43, 1, False, 1, ""),
+            "FaultEncoder": (44, 1, False, 1, ""),
+            "FaultWatchdog": (45, 1, False, 1, ""),
+            "FaultEstop": (46, 1, False, 1, ""),
+            "FaultUndervoltage": (47, 1, False, 1, ""),
         },
     )
+IMPLICIT_SENDER = {"DRIVE_CMD", "DRIVE_Z_CMD", *(f"DRIVE_{a}_STATUS" for a in "XYZ")}
 for _node in ("CONTROLLER", "IMU", "DRIVE_X", "DRIVE_Y", "DRIVE_Z"):
     SPEC[f"HEARTBEAT_{_node}"] = (3, {"NodeState": (16, 8, False, 1, "")})
 
 TRANSMITTER = {
     "SYNC": "CONTROLLER",
-    "DRIVE_X_CMD": "CONTROLLER",
-    "DRIVE_Y_CMD": "CONTROLLER",
+    "DRIVE_CMD": "CONTROLLER",
     "DRIVE_Z_CMD": "CONTROLLER",
     "IMU_ANGLES": "IMU",
     "IMU_RATES": "IMU",
@@ -93,7 +103,8 @@ def test_layout_matches_the_spec(db, name: str) -> None:
         got[s.name] = (s.start, s.length, s.is_signed, s.scale, s.unit or "")
     assert got.pop("CRC") == (0, 8, False, 1, "")
     assert got.pop("Counter") == (8, 4, False, 1, "")
-    assert got.pop("Sender") == (12, 4, False, 1, "")
+    if name not in IMPLICIT_SENDER:
+        assert got.pop("Sender") == (12, 4, False, 1, "")
     assert got == payload
     # payload signals are listed in bit order, which is the order encode() takes them
     starts = [s.start for s in m.signals]
@@ -118,7 +129,12 @@ def test_transmitters_and_receivers(db, hw: HwConfig) -> None:
         hb = db.get_message_by_name(constants.heartbeat_message(node))
         assert hb.senders == [node.upper()]
     assert db.get_message_by_name("IMU_ANGLES").receivers == {"CONTROLLER"}
-    assert db.get_message_by_name("DRIVE_X_CMD").receivers == {"DRIVE_X"}
+    cmd = db.get_message_by_name("DRIVE_CMD")
+    assert cmd.receivers == {"DRIVE_X", "DRIVE_Y"}
+    # each drive's field reaches only that drive; Enable reaches both
+    assert cmd.get_signal_by_name("CurrentX").receivers == ["DRIVE_X"]
+    assert cmd.get_signal_by_name("CurrentY").receivers == ["DRIVE_Y"]
+    assert set(cmd.get_signal_by_name("Enable").receivers) == {"DRIVE_X", "DRIVE_Y"}
     assert db.get_message_by_name("DRIVE_Z_CMD").receivers == {"DRIVE_Z"}
     assert db.get_message_by_name("SYNC").receivers == {"IMU", "DRIVE_X", "DRIVE_Y", "DRIVE_Z"}
 
@@ -138,7 +154,7 @@ def test_priorities(hw: HwConfig) -> None:
     groups = [
         ["ESTOP"],
         ["SYNC"],
-        ["DRIVE_X_CMD", "DRIVE_Y_CMD", "DRIVE_Z_CMD"],
+        ["DRIVE_CMD", "DRIVE_Z_CMD"],
         ["IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS", "DRIVE_Z_STATUS"],
         [n for n in ids if n.startswith("HEARTBEAT_")],
     ]
@@ -176,7 +192,10 @@ def test_resolution_fine_enough_for_control(db) -> None:
         assert rates.get_signal_by_name(s).scale <= 0.01
     # docs/DESIGN.md §8.6: yaw ≤ 0.011° (0.2 mrad: 0.3 mm of heading error over 1.4 m)
     assert angles.get_signal_by_name("Yaw").scale <= 0.011
-    assert db.get_message_by_name("DRIVE_X_CMD").get_signal_by_name("Current").scale <= 0.001
+    cmd = db.get_message_by_name("DRIVE_CMD")
+    for s in ("CurrentX", "CurrentY"):
+        assert cmd.get_signal_by_name(s).scale <= 0.001
+    assert db.get_message_by_name("DRIVE_Z_CMD").get_signal_by_name("Current").scale <= 0.001
 
 
 def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
@@ -192,12 +211,20 @@ def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
     yaw = sig("IMU_ANGLES", "Yaw")
     assert yaw.minimum == -180.0 and yaw.maximum == pytest.approx(180.0, abs=0.011)
     assert sig("IMU_RATES", "YawRate").maximum > hw.safety.sensor_max_yaw_rate_dps
-    assert sig("DRIVE_X_CMD", "Current").maximum >= hw.limits.max_current_a
+    for s in ("CurrentX", "CurrentY"):
+        assert sig("DRIVE_CMD", s).maximum >= hw.limits.max_current_a
+    assert sig("DRIVE_Z_CMD", "Current").maximum >= hw.limits.max_current_a
     ball_rate_radps = hw.limits.max_speed_mps / hw.model.r_ball_m
     assert sig("DRIVE_X_STATUS", "Velocity").maximum > 2 * ball_rate_radps
+    assert sig("DRIVE_X_STATUS", "Velocity").maximum > hw.safety.sensor_max_ball_speed_radps
+    # The Position wraps (docs/DESIGN.md §4.6): the fastest plausible ball moves less than
+    # half the wrap between two fresh samples — sensor_timeout_cycles + 1 periods — at 500 Hz
+    # and at 1 kHz, so the controller's shortest-way unwrapping is unambiguous.
     pos = sig("DRIVE_X_STATUS", "Position")
-    revs = pos.maximum / hw.drive.encoder_counts_per_rev
-    assert revs * 2 * math.pi * hw.model.r_ball_m > 100.0  # > 100 m of travel before saturation
+    half_rad = (pos.maximum + 1) / hw.drive.encoder_counts_per_rev * 2 * math.pi
+    for rate_hz in (hw.control.rate_hz, 1000.0):
+        gap_s = (hw.safety.sensor_timeout_cycles + 1) / rate_hz
+        assert hw.safety.sensor_max_ball_speed_radps * gap_s < 0.5 * half_rad
 
 
 def test_yaw_frames_round_trip_through_cantools(db, codec) -> None:
@@ -242,7 +269,7 @@ def test_fault_bits_match_constants(db) -> None:
         m = db.get_message_by_name(f"DRIVE_{axis}_STATUS")
         faults = [s for s in m.signals if s.name.startswith("Fault")]
         assert tuple(s.name for s in faults) == constants.FAULT_SIGNALS
-        assert [s.start for s in faults] == list(range(58, 64))
+        assert [s.start for s in faults] == list(range(42, 48))
         assert all(s.length == 1 for s in faults)
     flags = list(constants.DriveFault)
     assert len(flags) == len(constants.FAULT_SIGNALS)
@@ -261,7 +288,8 @@ def test_fault_flag_helpers_round_trip() -> None:
 
 def test_header_constant(db) -> None:
     for m in db.messages:
-        assert tuple(s.name for s in m.signals[:3]) == constants.HEADER_SIGNALS
+        n = 2 if m.name in IMPLICIT_SENDER else 3  # no Sender: it is folded into the CRC
+        assert tuple(s.name for s in m.signals[:n]) == constants.HEADER_SIGNALS[:n]
 
 
 def test_frame_bits_match_design_budget() -> None:
@@ -277,11 +305,19 @@ def test_bus_load_under_budget(hw: HwConfig) -> None:
         codec, hw.control.rate_hz, hw.can.bitrate, len(hw.can.nodes), hw.can.heartbeat_period_s
     )
     load = bl["load_percent_worst"] / 100
-    # per cycle: SYNC 2, IMU 8+8, status 8+8, commands 5+5 bytes; heartbeats 4×3 bytes at 10 Hz
-    per_cycle = sum(frame_bits(n) for n in (2, 8, 8, 8, 8, 5, 5))
+    # per cycle: SYNC 2, IMU 8+8, status 6+6, group command 6 bytes; heartbeats 4×3 bytes
+    # at 10 Hz (docs/DESIGN.md §4.5)
+    per_cycle = sum(frame_bits(n) for n in (2, 8, 8, 6, 6, 6))
+    assert per_cycle == 690
     per_hb = 4 * frame_bits(3)
     expected = (
         per_cycle * hw.control.rate_hz + per_hb / hw.can.heartbeat_period_s
     ) / hw.can.bitrate
     assert load == pytest.approx(expected)
     assert load < 0.7
+    # … and at 1 kHz (issue 13: ≤ 70 % worst case, heartbeats included)
+    at_1k = codec.schedule.bus_load(
+        codec, 1000.0, hw.can.bitrate, len(hw.can.nodes), hw.can.heartbeat_period_s
+    )
+    assert at_1k["load_percent_worst"] == pytest.approx(69.34)
+    assert at_1k["load_percent_worst"] <= 70.0

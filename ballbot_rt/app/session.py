@@ -47,7 +47,7 @@ from ..protocol.profiles import adapter_for
 from ..protocol.profiles.odrive import UNREAD, watchdog_problems
 from ..runtime import rtsetup
 from ..runtime.clocks import MonotonicClock, SimTimeClock, SimTimeView, SimulatedClock
-from ..runtime.link import ControllerLink
+from ..runtime.link import ControllerLink, check_unwrap_bound
 from ..runtime.loop import ControlLoop, RunResult, RunSpec, Stall
 from ..runtime.reasons import Fault, FaultReason
 from ..runtime.recorder import MCAP_NAME, McapRecorder
@@ -359,6 +359,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
         interface = opts.interface
         channel = opts.channel
     drive_profile = adapter_for(cfg)  # None: native (docs/DESIGN.md §9.1)
+    if drive_profile is None:  # before any bus is opened or file written
+        check_unwrap_bound(cfg, codec)
     wanted = codec.schedule.controller_rx_ids(codec, cfg.can.nodes)
     if drive_profile is not None:
         wanted = sorted(set(wanted) | set(drive_profile.rx_ids))

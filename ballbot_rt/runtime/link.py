@@ -9,8 +9,9 @@ Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATU
 
 1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted.
    A drive status carries its sender implicitly (in the CRC, docs/DESIGN.md §4.6): a frame
-   whose CRC fails is tried against the other configured node ids (error path only) and,
-   if one matches, it is a valid frame of that node, classified in step 2;
+   of another node fails the CRC, so it counts as a CRC error (the budget stops the robot),
+   not as ``wrong_sender`` — a CRC that fits another node's id cannot be told from a
+   corrupted frame (1 in 256 corrupted frames fits any given id);
 2. sender — the configured node id, else ``wrong_sender`` (our own id: ``foreign``);
 3. counter against the stream's last accepted one (:class:`E2EReceiver`, profile 1) — a
    REPEATED counter is a frozen/stale stream;
@@ -25,8 +26,9 @@ the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
 ``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
 re-synchronised on that frame instead of being rejected forever.
 
-Any frame on an id only this controller sends (SYNC, DRIVE_CMD, DRIVE_Z_CMD, our heartbeat), or any
-frame carrying our sender id, means another node is acting as the controller
+Any frame on an id only this controller sends (SYNC, DRIVE_CMD, DRIVE_Z_CMD, our
+heartbeat) that is valid for some node id (for the commands: whose CRC fits any 4-bit id),
+or any frame carrying our sender id, means another node is acting as the controller
 (``foreign``). Only when the bus hands back our own frames (``receive_own_messages``
 on) are frames with ``is_rx`` False skipped as ours: python-can's socketcan backend sets
 ``is_rx`` False for every frame *created on this host* (the kernel's MSG_DONTROUTE) — on
@@ -72,6 +74,7 @@ _K_OWN = 7  # an id only the controller sends
 _K_PROFILE = 8  # a drive-profile frame (docs/DESIGN.md §9.1): handed to the adapter
 
 _TWO_PI = 2.0 * math.pi
+_ANY_NODE = range(16)  # every 4-bit node id: who an implicit-sender frame may be from
 _DEG = math.pi / 180.0
 
 
@@ -170,9 +173,16 @@ class CycleFrames:
         return self.n_answers - self.fresh_mask.bit_count()
 
 
-def _check_unwrap_bound(cfg: HwConfig, half_counts: int) -> None:
+def position_wrap_counts(codec: Codec) -> int:
+    """How many encoder counts the drives' wrapping Position field holds (2^bits, DBC)."""
+    status = codec[codec.schedule.answers[_K_DRIVE_X]]
+    return 1 << next(s.length_bits for s in status.signals if s.name == "Position")
+
+
+def check_unwrap_bound(cfg: HwConfig, codec: Codec) -> None:
     """Refuse a config whose fastest plausible ball could move half the wrapping
     Position's range between two fresh samples (docs/DESIGN.md §4.6)."""
+    half_counts = position_wrap_counts(codec) // 2
     s = cfg.safety
     half_rad = half_counts * _TWO_PI / cfg.drive.encoder_counts_per_rev
     gap_s = (s.sensor_timeout_cycles + 1) * cfg.control.period_s
@@ -262,16 +272,13 @@ class ControllerLink:
                 f"{codec.dbc_path}: the drive commands' fields are {list(sched.command_fields)},"
                 f" the link sends {layout}"
             )
-        self._node_ids = tuple(sorted(set(nodes.values())))  # who an implicit frame may be from
         # Position unwrapping (docs/DESIGN.md §4.6): the field's modulus, per drive the last
         # raw count and the unwrapped count (starting at 0: the first sample is its own value)
-        pos_bits = next(
-            s.length_bits for s in codec[sched.answers[_K_DRIVE_X]].signals if s.name == "Position"
-        )
-        self._pos_half = 1 << (pos_bits - 1)
-        self._pos_mask = (1 << pos_bits) - 1
+        wrap = position_wrap_counts(codec)
+        self._pos_half = wrap // 2
+        self._pos_mask = wrap - 1
         if self.profile is None:
-            _check_unwrap_bound(cfg, self._pos_half)
+            check_unwrap_bound(cfg, codec)
         self._pos_raw = [0, 0, 0]
         self._pos_counts = [0, 0, 0]
         self._hb = codec[sched.heartbeats[CONTROLLER]]
@@ -475,8 +482,10 @@ class ControllerLink:
         if values[0]:
             sender = values[2]
         else:
-            # implicit sender: a valid frame of another node fails our CRC (error path)
-            who = mc.sender_of(msg.data, self._node_ids) if mc.implicit_sender else None
+            # Implicit sender (§4.6): another node's frame fails our CRC. On an id only we
+            # send, any node's valid frame is foreign — tried on the error path; elsewhere
+            # a CRC that fits another node cannot be told from corruption: a CRC error.
+            who = mc.sender_of(msg.data, _ANY_NODE) if kind == _K_OWN else None
             if who is None:
                 f.crc_errors += 1
                 self.crc_errors_total += 1

@@ -198,7 +198,6 @@ class SimulatedRobot:
         self._cmd_axis = {
             mc.frame_id: (k, tuple(fields[mc.name])) for k, mc in enumerate(self._m_cmd)
         }
-        self._node_ids = tuple(sorted(set(nodes.values())))
         self._sync_id = self._m_sync.frame_id
         self._estop_id = self._m_estop.frame_id
         # One reusable frame per message we send (python-can copies on send).
@@ -447,7 +446,7 @@ class SimulatedRobot:
         crc_ok, counter = values[0], values[1]
         if not crc_ok:
             # the controller's node id is in the CRC: another node's frame fails it
-            if mc.sender_of(data, self._node_ids) is not None:
+            if mc.sender_of(data, range(16)) is not None:
                 st["cmd_bad_sender"] += len(axes)
             else:
                 st["cmd_bad_crc"] += len(axes)

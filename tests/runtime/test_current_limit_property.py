@@ -50,9 +50,10 @@ class ScriptedRobot:
         c, n = self.codec, self.cfg.can.nodes
         while (msg := self.bus.recv(0.0)) is not None:
             m = self.db.get_message_by_frame_id(msg.arbitration_id)
-            if m.name in ("DRIVE_X_CMD", "DRIVE_Y_CMD"):
+            if m.name == "DRIVE_CMD":  # the group command: each drive's field
                 d = m.decode(msg.data)
-                self.commands.append((d["Current"], d["Enable"]))
+                self.commands.append((d["CurrentX"], d["Enable"]))
+                self.commands.append((d["CurrentY"], d["Enable"]))
             elif m.name == "SYNC":
                 k = m.decode(msg.data)["Counter"]
                 if self.i >= len(self.rows):
@@ -84,7 +85,8 @@ def test_no_current_command_exceeds_the_limit(hw: HwConfig, virtual_channel: str
             "tilt_rate_limit_dps": 1e6,
             "sensor_max_angle_deg": 1e6,
             "sensor_max_rate_dps": 1e6,
-            "sensor_max_ball_speed_radps": 1e6,
+            # the wire's full scale: never trips, and keeps the Position unwrap bound (§4.6)
+            "sensor_max_ball_speed_radps": 32.767,
             "max_tracking_error_m": 1e6,
             "arm_hold_s": 0.0,
         },

@@ -44,8 +44,8 @@ def answer_cycle(other: can.BusABC, codec: Codec, hw: HwConfig, counter: int, **
     n = hw.can.nodes
     send(other, codec, "IMU_ANGLES", counter, over.get("imu", n["imu"]), 1.5, -0.25, -90.0, 1)
     send(other, codec, "IMU_RATES", counter, n["imu"], 10.0, -2.5, 57.3)
-    send(other, codec, "DRIVE_X_STATUS", counter, n["drive_x"], 4096, 0.5, 1, 0, 0, 0, 0, 0, 0)
-    send(other, codec, "DRIVE_Y_STATUS", counter, n["drive_y"], -8192, -1.25, 1, 0, 0, 0, 0, 0, 0)
+    send(other, codec, "DRIVE_X_STATUS", counter, n["drive_x"], 1000, 0.5, 1, 0, 0, 0, 0, 0, 0)
+    send(other, codec, "DRIVE_Y_STATUS", counter, n["drive_y"], -1500, -1.25, 1, 0, 0, 0, 0, 0, 0)
 
 
 def cycle(link: ControllerLink, k: int) -> None:
@@ -66,8 +66,8 @@ def test_fresh_frames_decoded_to_si_units(pair, codec: Codec, hw: HwConfig) -> N
     assert f.dphi_y == pytest.approx(math.radians(-2.5))
     assert f.yaw == pytest.approx(math.radians(-90.0)) and f.dyaw == pytest.approx(1.0, abs=1e-4)
     cpr = hw.drive.encoder_counts_per_rev
-    assert f.theta_x == pytest.approx(2 * math.pi * 4096 / cpr)
-    assert f.theta_y == pytest.approx(-2 * math.pi * 8192 / cpr)
+    assert f.theta_x == pytest.approx(2 * math.pi * 1000 / cpr)
+    assert f.theta_y == pytest.approx(-2 * math.pi * 1500 / cpr)
     assert f.dtheta_x == pytest.approx(0.5) and f.dtheta_y == pytest.approx(-1.25)
     assert f.drive_state_x == 1 and f.fault_bits_x == 0
 
@@ -92,17 +92,66 @@ def test_late_corrupt_wrong_sender_and_foreign_frames(pair, codec: Codec, hw: Hw
     # cycle 2: IMU frame from the wrong node id, and a command frame on the bus from node 9
     link.begin_cycle(2, 0.004)
     send(other, codec, "IMU_ANGLES", 2, n["drive_y"], 0.0, 0.0, 0.0, 1)
-    send(other, codec, "DRIVE_X_CMD", 2, 9, 5.0, 1)
+    send(other, codec, "DRIVE_CMD", 2, 9, 5.0, 5.0, 1)  # its CRC over node 9 (implicit)
     link.drain()
     assert link.frames.wrong_sender_id == codec["IMU_ANGLES"].frame_id
     assert link.frames.wrong_sender == n["drive_y"]
-    assert link.frames.foreign_id == codec["DRIVE_X_CMD"].frame_id
+    assert link.frames.foreign_id == codec["DRIVE_CMD"].frame_id
     assert link.frames.foreign_sender == 9
     # cycle 3: a sensor frame claiming to come from the controller itself
     link.begin_cycle(3, 0.006)
     send(other, codec, "IMU_RATES", 3, n["controller"], 0.0, 0.0, 0.0)
     link.drain()
     assert link.frames.foreign_id == codec["IMU_RATES"].frame_id
+
+
+def test_drive_status_from_another_node_fails_its_crc(pair, codec: Codec, hw: HwConfig) -> None:
+    """The drive status carries its sender in the CRC only (docs/DESIGN.md §4.6): a frame
+    another node sends on DRIVE_X_STATUS — the y drive's id, the IMU's, ours, a stranger's —
+    is never fresh and counts as a CRC error (not as wrong_sender: a CRC that fits another
+    id cannot be told from corruption)."""
+    link, other = pair
+    n = hw.can.nodes
+    for k, sender in enumerate((n["drive_y"], n["imu"], n["controller"], 9, 15)):
+        link.begin_cycle(k, k * 0.002)
+        send(other, codec, "DRIVE_X_STATUS", k, sender, 100, 0.5, 1, 0, 0, 0, 0, 0, 0)
+        link.drain()
+        f = link.frames
+        assert not f.fresh[2] and f.crc_errors == 1, sender
+        assert f.wrong_sender_id < 0 and f.foreign_id < 0, sender
+    link.begin_cycle(5, 0.01)
+    send(other, codec, "DRIVE_X_STATUS", 5, n["drive_x"], 100, 0.5, 1, 0, 0, 0, 0, 0, 0)
+    link.drain()
+    assert link.frames.fresh[2] and link.frames.crc_errors == 0
+
+
+def test_wrapping_position_is_unwrapped(pair, codec: Codec, hw: HwConfig) -> None:
+    """The 12-bit Position wraps every 4096 counts; the link follows the shortest step
+    (< 2048 counts between fresh samples), over several turns either way."""
+    link, other = pair
+    x = hw.can.nodes["drive_x"]
+    cpr = hw.drive.encoder_counts_per_rev
+    true = 0
+    steps = [2000] * 12 + [-2047] * 30 + [1234, -5, 0, 2047, -2047, 17]
+    for k, step in enumerate(steps):
+        true += step
+        wrapped = (true + 2048) % 4096 - 2048  # what a drive's encoder field holds
+        link.begin_cycle(k, k * 0.002)
+        send(other, codec, "DRIVE_X_STATUS", k, x, wrapped, 0.0, 1, 0, 0, 0, 0, 0, 0)
+        link.drain()
+        assert link.frames.fresh[2]
+        assert link.frames.theta_x == pytest.approx(2 * math.pi * true / cpr), (k, true)
+    # a stale frame (last cycle's counter) does not move the reference
+    link.begin_cycle(len(steps), 1.0)
+    send(other, codec, "DRIVE_X_STATUS", len(steps) - 1, x, 0, 0.0, 1, 0, 0, 0, 0, 0, 0)
+    link.drain()
+    assert not link.frames.fresh[2]
+    k = len(steps) + 1
+    link.begin_cycle(k, 1.002)
+    send(other, codec, "DRIVE_X_STATUS", k, x, (true + 10 + 2048) % 4096 - 2048, 0.0, 1, 0, 0,
+         0, 0, 0, 0)  # fmt: skip
+    link.drain()
+    assert link.frames.theta_x == pytest.approx(2 * math.pi * (true + 10) / cpr)
 
 
 def test_frozen_counter_is_stale_even_when_it_matches_the_sync(pair, codec, hw) -> None:
@@ -174,18 +223,19 @@ def test_what_the_controller_sends_decodes_with_cantools(pair, codec, hw) -> Non
     while (msg := other.recv(0.5)) is not None:
         m = db.get_message_by_frame_id(msg.arbitration_id)
         got[m.name] = m.decode(msg.data, decode_choices=False)
-        if len(got) == 5:
+        if len(got) == 4:
             break
     me = hw.can.nodes["controller"]
     assert got["SYNC"]["Counter"] == 21 % 16 and got["SYNC"]["Sender"] == me
-    assert got["DRIVE_X_CMD"]["Current"] == pytest.approx(3.211)  # rounded to the mA
-    assert got["DRIVE_Y_CMD"]["Current"] == pytest.approx(-15.5)
-    assert got["DRIVE_X_CMD"]["Enable"] == 1 and got["DRIVE_Y_CMD"]["Counter"] == 21 % 16
+    cmd = got["DRIVE_CMD"]  # the group command: both drives' fields, one frame
+    assert cmd["CurrentX"] == pytest.approx(3.211)  # rounded to the mA
+    assert cmd["CurrentY"] == pytest.approx(-15.5)
+    assert cmd["Enable"] == 1 and cmd["Counter"] == 21 % 16 and "Sender" not in cmd
     assert got["HEARTBEAT_CONTROLLER"]["NodeState"] == 2
     assert got["ESTOP"]["Reason"] == 4
     for name in got:  # every frame carries a valid E2E CRC
         mc = codec[name]
-        assert mc.decode(bytes(mc.encode(0, 0, *([0] * len(mc.signals)))))[0]
+        assert mc.decode(bytes(mc.encode(0, me, *([0] * len(mc.signals)))))[0]
 
 
 @pytest.mark.parametrize("own_messages", [False, True])

@@ -29,7 +29,7 @@ from ballbot_rt.runtime.safety import SafetyMonitor
 from ballbot_rt.runtime.states import State
 
 EXAMPLES = 2000
-CURRENT_LSB_A = 0.001  # DRIVE_*_CMD Current resolution (DBC factor)
+CURRENT_LSB_A = 0.001  # DRIVE_CMD CurrentX/CurrentY resolution (DBC factor)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def _message(spec: tuple, codec: Codec, hw: HwConfig, k: int) -> can.Message:
     _, which, bits, mode, counter, sender = spec
     mc = codec.messages[which % len(codec.messages)]
     if mode == "any":
-        data = mc.with_crc(bits[: mc.dlc])
+        data = mc.with_crc(bits[: mc.dlc], sender)  # implicit sender: its CRC (§4.6)
     else:
         # The header right: garbage values get past CRC, sender and counter checks.
         own = {"IMU_ANGLES": "imu", "IMU_RATES": "imu", "DRIVE_X_STATUS": "drive_x",
@@ -118,7 +118,7 @@ def test_random_frames_never_crash_the_link_nor_exceed_the_current_limit(
     params = ControlParams.from_config(hw)
     ctrl = BallbotController(params)
     limit_a = params.current_limit_a
-    cmd_x, cmd_y = codec["DRIVE_X_CMD"], codec["DRIVE_Y_CMD"]
+    cmd = codec["DRIVE_CMD"]
     for k, specs in enumerate(cycles):
         t = k * hw.control.period_s
         try:
@@ -144,9 +144,9 @@ def test_random_frames_never_crash_the_link_nor_exceed_the_current_limit(
         # What actually went out on the wire (the other handle sees our frames).
         seen = 0
         while (msg := other.recv(0.0)) is not None:
-            for mc in (cmd_x, cmd_y):
-                if msg.arbitration_id == mc.frame_id:
-                    crc_ok, _counter, _sender, current_a, _enable = mc.decode(msg.data)
-                    assert crc_ok and abs(current_a) <= limit_a + CURRENT_LSB_A / 2
-                    seen += 1
-        assert seen == 2
+            if msg.arbitration_id == cmd.frame_id:
+                crc_ok, _counter, _sender, current_x, current_y, _enable = cmd.decode(msg.data)
+                assert crc_ok and abs(current_x) <= limit_a + CURRENT_LSB_A / 2
+                assert abs(current_y) <= limit_a + CURRENT_LSB_A / 2
+                seen += 1
+        assert seen == 1

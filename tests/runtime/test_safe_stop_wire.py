@@ -2,7 +2,7 @@
 
 For each fault kind, decoded from ``can.log`` (cantools + the DBC, not the project's codec):
 the cycle k that detects the fault (``summary.fault.cycle``) carries, after its SYNC,
-``DRIVE_X_CMD`` and ``DRIVE_Y_CMD`` with k's SYNC counter, Current = 0 and Enable = 0, and
+``DRIVE_CMD`` (both drives' fields) with k's SYNC counter, currents 0 and Enable = 0, and
 an ESTOP from the controller with the reason's code; cycle k + 1 repeats the ESTOP (next
 E2E counter) and again commands zero current, disabled. No ESTOP before cycle k: the
 detecting cycle is the first to stop the robot, not a later "repeat".
@@ -64,13 +64,14 @@ def _run(
 
 def _assert_stopped(cfg: HwConfig, c: WireCycle, what: str) -> None:
     controller = cfg.can.nodes["controller"]
-    for name in ("DRIVE_X_CMD", "DRIVE_Y_CMD"):
-        cmds = c.named(name, sender=controller)
-        assert len(cmds) == 1, f"{what}: {len(cmds)} {name} from the controller"
-        cmd = cmds[0]
-        assert cmd["Counter"] == c.sync_counter, f"{what}: {name} counter ≠ SYNC counter"
-        assert cmd["Current"] == 0.0, f"{what}: {name} Current = {cmd['Current']} A"
-        assert cmd["Enable"] == 0, f"{what}: {name} Enable = 1"
+    name = "DRIVE_CMD"
+    cmds = c.named(name, sender=controller)
+    assert len(cmds) == 1, f"{what}: {len(cmds)} {name} from the controller"
+    cmd = cmds[0]
+    assert cmd["Counter"] == c.sync_counter, f"{what}: {name} counter ≠ SYNC counter"
+    for field in ("CurrentX", "CurrentY"):
+        assert cmd[field] == 0.0, f"{what}: {name} {field} = {cmd[field]} A"
+    assert cmd["Enable"] == 0, f"{what}: {name} Enable = 1"
 
 
 @pytest.mark.parametrize(
@@ -151,7 +152,7 @@ def test_a_bug_inside_the_loop_still_stops_the_drives_on_the_wire(
     controller = hw.can.nodes["controller"]
     for i in range(bad_cycle):
         assert not cycles[i].named("ESTOP", sender=controller)
-    assert any(c.named("DRIVE_X_CMD")[0]["Enable"] == 1 for c in cycles[:bad_cycle])
+    assert any(c.named("DRIVE_CMD")[0]["Enable"] == 1 for c in cycles[:bad_cycle])
     last = cycles[bad_cycle]
     _assert_stopped(hw, last, f"cycle {bad_cycle} (the exception)")
     estops = last.named("ESTOP", sender=controller)

@@ -16,6 +16,7 @@ import can
 import cantools
 
 from ballbot_rt.config import HwConfig
+from ballbot_rt.protocol.codec import Codec
 
 
 @dataclass
@@ -41,6 +42,7 @@ class WireCycle:
 def wire_cycles(cfg: HwConfig, run_dir: Path) -> list[WireCycle]:
     """``run_dir/can.log`` cut into cycles at the controller's SYNC frames."""
     db = cantools.database.load_file(str(cfg.dbc_path))
+    codec = Codec.from_config(cfg)
     controller = cfg.can.nodes["controller"]
     cycles: list[WireCycle] = []
     with can.CanutilsLogReader(run_dir / "can.log") as reader:
@@ -53,6 +55,8 @@ def wire_cycles(cfg: HwConfig, run_dir: Path) -> list[WireCycle]:
                 sig = m.decode(bytes(msg.data), decode_choices=False)
             except Exception:
                 continue  # a frame the simulator corrupted on purpose
+            if "Sender" not in sig:  # implicit sender (docs/DESIGN.md §4.6): in the CRC
+                sig["Sender"] = codec[m.name].sender_of(bytes(msg.data), range(16))
             if m.name == "SYNC" and sig["Sender"] == controller:
                 cycles.append(WireCycle(int(sig["Counter"])))
             elif cycles:

@@ -53,6 +53,11 @@ class Controller:
         self.k = 0  # next SYNC index
         self.frames: list[Frame] = []
         self.cpr = cfg.drive.encoder_counts_per_rev
+        # the drives' Position wraps at its field's width (docs/DESIGN.md §4.6): unwrapped here
+        pos = next(s for s in self.codec["DRIVE_X_STATUS"].signals if s.name == "Position")
+        self._pos_mod = 1 << pos.length_bits
+        self._pos_last = [0, 0]
+        self._pos_counts = [0, 0]
 
     def close(self) -> None:
         self.bus.shutdown()
@@ -83,8 +88,16 @@ class Controller:
         return out
 
     def command(self, counter: int, currents_a: Iterable[float], enable: int = 1) -> None:
-        for name, i in zip(("DRIVE_X_CMD", "DRIVE_Y_CMD"), currents_a, strict=True):
-            self.send(name, counter, i, enable)
+        x, y = currents_a  # the group command: each drive's field
+        self.send("DRIVE_CMD", counter, x, y, enable)
+
+    def unwrap(self, axis: int, raw: int) -> int:
+        """Encoder counts from successive wrapped Positions (the shortest step)."""
+        mod = self._pos_mod
+        step = (raw - self._pos_last[axis] + mod // 2) % mod - mod // 2
+        self._pos_last[axis] = raw
+        self._pos_counts[axis] += step
+        return self._pos_counts[axis]
 
     def decode(self, frame: Frame) -> tuple[Any, ...]:
         return self.codec[frame.name].decode(frame.data)
@@ -121,7 +134,7 @@ def measure(ctl: Controller, frames: list[Frame]) -> dict[str, tuple[float, floa
             dphi = [math.radians(v[3]), math.radians(v[4])]
         elif f.name in ("DRIVE_X_STATUS", "DRIVE_Y_STATUS"):
             axis = 0 if f.name == "DRIVE_X_STATUS" else 1
-            theta[axis] = v[3] * 2.0 * math.pi / ctl.cpr
+            theta[axis] = ctl.unwrap(axis, v[3]) * 2.0 * math.pi / ctl.cpr
             dtheta[axis] = v[4]
     return {
         "x": (theta[0], phi[0], dtheta[0], dphi[0]),

@@ -332,19 +332,21 @@ def test_nan_payload_at_byte_level(simulate, db, value, expected):
 def test_nan_defaults_to_all_measurements_of_a_drive(simulate, db):
     ctl, _, _ = simulate(["nan@0:node=drive_x,value=min"], 3)
     ref = db.decode_message(0x191, ctl.named("DRIVE_X_STATUS")[0].data, decode_choices=False)
-    assert ref["Position"] == -(1 << 23) and ref["Velocity"] == pytest.approx(-32.768)
+    assert ref["Position"] == -(1 << 11) and ref["Velocity"] == pytest.approx(-32.768)
 
 
 def test_spoofed_commands_from_a_foreign_sender(simulate, hw: HwConfig):
     ctl, robot, _ = simulate(["spoof@0.1:current=7.5"], 100)
-    for name in ("DRIVE_X_CMD", "DRIVE_Y_CMD"):
-        frames = ctl.named(name)
-        assert {f.cycle for f in frames} == set(range(50, 100))
-        for f in frames:
-            crc_ok, counter, sender, current, enable = ctl.decode(f)
-            assert crc_ok and counter == f.cycle % 16  # looks like this cycle's command …
-            assert sender == 15 and sender not in hw.can.nodes.values()  # … from a stranger
-            assert (current, enable) == (7.5, 1)
+    frames = ctl.named("DRIVE_CMD")
+    assert {f.cycle for f in frames} == set(range(50, 100))
+    for f in frames:
+        mc = ctl.codec["DRIVE_CMD"]
+        assert not ctl.decode(f)[0]  # fails the CRC over the controller's id …
+        crc_ok, counter, sender, current_x, current_y, enable = mc.decode(f.data, 15)
+        assert crc_ok and counter == f.cycle % 16  # … looks like this cycle's command …
+        assert mc.sender_of(f.data, range(16)) == 15  # … from a stranger
+        assert 15 not in hw.can.nodes.values()
+        assert (current_x, current_y, enable) == (7.5, 7.5, 1)
     assert not any(d.enabled for d in robot.drives)  # the robot's drives never took them
 
 

@@ -67,7 +67,12 @@ def test_answers_each_sync_with_its_four_frames(pair, db):
             ref = db.decode_message(
                 f.frame_id, f.data, decode_choices=False
             )  # cantools agrees on the content
-            assert ref["Counter"] == k % 16 and ref["Sender"] == sender_of[f.name]
+            assert ref["Counter"] == k % 16
+            if f.name.startswith("DRIVE_"):  # implicit sender: in the CRC (DESIGN §4.6)
+                assert "Sender" not in ref
+                assert ctl.codec[f.name].sender_of(f.data, range(16)) == sender_of[f.name]
+            else:
+                assert ref["Sender"] == sender_of[f.name]
         ctl.command(k, (0.0, 0.0), enable=0)
         robot.poll()
     assert robot.sync_count == 40
@@ -117,25 +122,27 @@ def test_commands_need_crc_sender_and_this_cycles_counter(pair):
     k = ctl.sync()
     robot.poll()
     ctl.collect()
-    mc = ctl.codec["DRIVE_X_CMD"]
-    good = mc.encode(k, ctl.node_id, 5.0, 1)
+    mc = ctl.codec["DRIVE_CMD"]  # the group command: counts are per drive (two here)
+    good = mc.encode(k, ctl.node_id, 5.0, -2.0, 1)
     ctl.send_raw(mc.frame_id, bytes((good[0] ^ 1,)) + good[1:])  # CRC
-    ctl.send("DRIVE_X_CMD", k, 5.0, 1, sender=9)  # foreign sender (spoof)
-    ctl.send("DRIVE_X_CMD", (k - 1) % 16, 5.0, 1)  # stale counter
+    ctl.send("DRIVE_CMD", k, 5.0, -2.0, 1, sender=9)  # foreign sender (spoof), CRC from 9
+    ctl.send("DRIVE_CMD", (k - 1) % 16, 5.0, -2.0, 1)  # stale counter
     robot.poll()
     st = robot.stats
-    assert (st["cmd_bad_crc"], st["cmd_bad_sender"], st["cmd_bad_counter"]) == (1, 1, 1)
+    assert (st["cmd_bad_crc"], st["cmd_bad_sender"], st["cmd_bad_counter"]) == (2, 2, 2)
     assert not robot.drives[0].enabled and robot.plant.planes[0].current_target_a == 0.0
     # a spoofer on a third bus instance is rejected the same way
     spoofer = can.Bus(interface="virtual", channel=ctl.bus.channel_id, ignore_config=True)
-    spoofer.send(mc.message(mc.encode(k, 15, 5.0, 1)))
+    spoofer.send(mc.message(mc.encode(k, 15, 5.0, -2.0, 1)))
     spoofer.shutdown()
     robot.poll()
-    assert st["cmd_bad_sender"] == 2 and not robot.drives[0].enabled
-    ctl.send("DRIVE_X_CMD", k, 5.0, 1)
+    assert st["cmd_bad_sender"] == 4 and not robot.drives[0].enabled
+    ctl.send("DRIVE_CMD", k, 5.0, -2.0, 1)
     robot.poll()
+    # each drive took the current of its own field
     assert robot.drives[0].enabled and robot.plant.planes[0].current_target_a == 5.0
-    assert robot.drives[1].current_cmd_a == 0.0 and st["cmd_ok"] == 1
+    assert robot.drives[1].enabled and robot.plant.planes[1].current_target_a == -2.0
+    assert st["cmd_ok"] == 2
 
 
 def test_current_limit_and_enable(pair):

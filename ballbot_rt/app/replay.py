@@ -369,7 +369,7 @@ def read_can_log(
                 data = bytes.fromhex(data_text)
             mc = by_id.get(frame_id) if not flags else None
             ours = mc is not None and (frame_id in own_ids or frame_id == estop_id)
-            if ours and _sender(mc, data) == me:  # ours (a spoofer has another sender id)
+            if ours and _sender(mc, data, me) == me:  # ours (a spoofer has another sender id)
                 if frame_id == sync_id:
                     starts.append(len(tx))
                 tx.append(frame_id, flags, data)
@@ -384,10 +384,13 @@ def read_can_log(
     return rx, tx, starts
 
 
-def _sender(mc: MessageCodec, data: bytes) -> int:
-    if mc.implicit_sender:  # the sender is in the CRC only (docs/DESIGN.md §4.6)
-        who = mc.sender_of(data, range(16))
-        return -1 if who is None else who
+def _sender(mc: MessageCodec, data: bytes, me: int) -> int:
+    if mc.implicit_sender:
+        # The sender is in the CRC only (docs/DESIGN.md §4.6): a frame on our id whose CRC
+        # fits another node is a spoofer's; one that fits no node is ours, corrupted (a
+        # tampered log) — like a corrupted frame of ours with an explicit Sender nibble.
+        who = mc.sender_of(data, (me, *range(16)))
+        return me if who is None else who
     try:
         return int(mc.decode(data)[2])
     except (BallbotError, ValueError, TypeError):  # wrong DLC: not a frame we sent

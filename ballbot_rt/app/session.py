@@ -359,8 +359,10 @@ def run_session(opts: SessionOptions) -> SessionResult:
         interface = opts.interface
         channel = opts.channel
     drive_profile = adapter_for(cfg)  # None: native (docs/DESIGN.md §9.1)
-    if drive_profile is None:  # before any bus is opened or file written
-        check_unwrap_bound(cfg, codec)
+    if drive_profile is None:  # before any bus is opened or file written; the YAML's
+        # values (the in-process profile's longer timeouts run on sim time, which pauses
+        # with the host: the ball does not move in a freeze)
+        check_unwrap_bound(opts.cfg, codec)
     wanted = codec.schedule.controller_rx_ids(codec, cfg.can.nodes)
     if drive_profile is not None:
         wanted = sorted(set(wanted) | set(drive_profile.rx_ids))

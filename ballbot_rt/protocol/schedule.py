@@ -42,6 +42,7 @@ __all__ = [
     "frame_bits",
     "heartbeat_message",
     "next_counter",
+    "position_wrap_counts",
 ]
 
 CONTROLLER = "controller"  # node name of the controller in ``can.nodes`` and the DBC (BU_)
@@ -130,6 +131,14 @@ OPTIONAL_MEASUREMENT_SIGNALS: Mapping[str, tuple[str, ...]] = {
     YAW_DRIVE: ("Position", "Velocity"),
 }
 OPTIONAL_COMMANDS: Mapping[str, str] = {YAW_DRIVE: "DRIVE_Z_CMD"}
+
+
+def position_wrap_counts(codec: Codec) -> int:
+    """Encoder counts after which the drives' Position field wraps (2^bits, from the DBC;
+    docs/DESIGN.md §4.6): the x drive's status, its first measurement signal."""
+    status = codec[ROLE_NAMES["drive_x_status"]]
+    name = MEASUREMENT_SIGNALS["drive_x"][0]
+    return 1 << next(s.length_bits for s in status.signals if s.name == name)
 
 
 def cycle_counter(cycle: int) -> int:

@@ -53,7 +53,7 @@ from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
 from ..protocol.profiles import DriveAdapter, adapter_for
-from ..protocol.schedule import CONTROLLER, COUNTER_MASK
+from ..protocol.schedule import CONTROLLER, COUNTER_MASK, position_wrap_counts
 
 # The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y
 # and, when configured, the yaw drive — validated against the DBC) index
@@ -173,12 +173,6 @@ class CycleFrames:
         return self.n_answers - self.fresh_mask.bit_count()
 
 
-def position_wrap_counts(codec: Codec) -> int:
-    """How many encoder counts the drives' wrapping Position field holds (2^bits, DBC)."""
-    status = codec[codec.schedule.answers[_K_DRIVE_X]]
-    return 1 << next(s.length_bits for s in status.signals if s.name == "Position")
-
-
 def check_unwrap_bound(cfg: HwConfig, codec: Codec) -> None:
     """Refuse a config whose fastest plausible ball could move half the wrapping
     Position's range between two fresh samples (docs/DESIGN.md §4.6)."""
@@ -277,8 +271,6 @@ class ControllerLink:
         wrap = position_wrap_counts(codec)
         self._pos_half = wrap // 2
         self._pos_mask = wrap - 1
-        if self.profile is None:
-            check_unwrap_bound(cfg, codec)
         self._pos_raw = [0, 0, 0]
         self._pos_counts = [0, 0, 0]
         self._hb = codec[sched.heartbeats[CONTROLLER]]

@@ -60,7 +60,12 @@ from ..protocol.constants import (
     NodeState,
     fault_bits,
 )
-from ..protocol.schedule import COMMAND_ENABLE_SIGNAL, CONTROLLER, counter_delta
+from ..protocol.schedule import (
+    COMMAND_ENABLE_SIGNAL,
+    CONTROLLER,
+    counter_delta,
+    position_wrap_counts,
+)
 from . import faults as _faults
 from .backend import PlantBackend, make_plant
 from .faults import Fault
@@ -186,10 +191,8 @@ class SimulatedRobot:
             DriveNode(axis, node, nodes[node]) for axis, node in enumerate(sched.command_nodes)
         )
         # The encoder count wraps like a real one, at the Position field's width (DBC).
-        pos_name = _faults.MEASUREMENTS["drive_x"][0]
-        pos_bits = next(s.length_bits for s in self._m_status[0].signals if s.name == pos_name)
-        self._pos_half = 1 << (pos_bits - 1)
-        self._pos_mod = 1 << pos_bits
+        self._pos_mod = position_wrap_counts(c)
+        self._pos_half = self._pos_mod // 2
         # command frame id → (index in _m_cmd, ((axis, current index, enable index), …)):
         # each drive takes the current of its own field of a group command (§4.6)
         fields: dict[str, list[tuple[int, int, int]]] = {}

@@ -61,8 +61,8 @@ def test_lockstep_run_reproduces_every_frame(lockstep_run) -> None:
     assert res.difference is None
     n = len(rec.t)
     assert res.cycles_recorded == res.cycles_replayed == n > 6000
-    # SYNC and both commands every cycle, plus heartbeats
-    assert res.frames_compared == len(rec.tx) >= 3 * n
+    # SYNC and the group command every cycle, plus heartbeats
+    assert res.frames_compared == len(rec.tx) >= 2 * n
     assert set(State(s).name for s in rec.state) >= {"BALANCE", "TRACK", "HOLD", "STOP"}
     assert np.array_equal(res.current_recorded, res.current_replayed)
     assert np.abs(res.current_recorded).max() > 0.5  # the plan drove real currents
@@ -135,8 +135,8 @@ def test_changed_balance_gain_diverges_where_it_first_acts(tmp_path, lockstep_ru
     assert d.cycle == k0 and d.state == "BALANCE"
     axis = 0 if delta_a[0] > 0.001 else 1
     codec = Codec.from_config(cfg)
-    assert d.message == codec.schedule.commands[axis]
-    assert d.signal == codec[d.message].signals[0].name  # the current
+    assert d.message == codec.schedule.commands[0]  # the group command: both fields
+    assert d.signal == ("CurrentX", "CurrentY")[axis]  # the first current that differs
     assert res.differing_cycles > 100
     assert np.nanmax(np.abs(res.current_replayed - res.current_recorded)) > 0.001
 
@@ -145,7 +145,7 @@ def test_tampered_command_is_found_at_its_cycle(tmp_path, lockstep_run, cfg) -> 
     d = tmp_path / "run"
     shutil.copytree(lockstep_run, d)
     codec = Codec.from_config(cfg)
-    cmd_y = codec[codec.schedule.commands[1]]
+    cmd = codec[codec.schedule.commands[0]]  # DRIVE_CMD: CurrentY is bits 28..43
     sync = codec[codec.schedule.sync]
     lines = (d / "can.log").read_text().splitlines(keepends=True)
     cycle, target = -1, 4321
@@ -154,16 +154,16 @@ def test_tampered_command_is_found_at_its_cycle(tmp_path, lockstep_run, cfg) -> 
         fid, data = frame.split()[0].split("#")
         if int(fid, 16) == sync.frame_id:
             cycle += 1
-        elif int(fid, 16) == cmd_y.frame_id and cycle == target:
+        elif int(fid, 16) == cmd.frame_id and cycle == target:
             raw = bytearray(bytes.fromhex(data))
-            before = cmd_y.decode(bytes(raw))[3]
-            raw[2] ^= 0x04  # one bit of the current
+            before = cmd.decode(bytes(raw))[4]
+            raw[4] ^= 0x04  # one bit of the y current (bit 34)
             lines[i] = line.replace(data, raw.hex().upper())
-            after = cmd_y.decode(bytes(raw))[3]
+            after = cmd.decode(bytes(raw))[4]
             break
     (d / "can.log").write_text("".join(lines))
     res = replay(load_recording(d))
     diff = res.difference
     assert diff is not None and res.differing_cycles == 1
-    assert (diff.cycle, diff.message, diff.signal) == (target, cmd_y.name, cmd_y.signals[0].name)
+    assert (diff.cycle, diff.message, diff.signal) == (target, cmd.name, "CurrentY")
     assert diff.recorded.startswith(f"{after:.6g}") and diff.replayed.startswith(f"{before:.6g}")

@@ -190,16 +190,14 @@ def test_exception_in_the_loop_safe_drives_then_one_line_exit_1(
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["end"] == "internal_error" and "RuntimeError" in summary["fault"]["reason"]
     frames = _read_can_log(run_dir / "can.log", Codec.from_config(hw))
-    cmds = [(n, v) for n, v in frames if n in ("DRIVE_X_CMD", "DRIVE_Y_CMD")]
-    assert any(v[4] == 1 for _, v in cmds)  # the drives were enabled before
-    last = {n: v for n, v in cmds}  # the last command of each drive
-    for name in ("DRIVE_X_CMD", "DRIVE_Y_CMD"):
-        crc_ok, _counter, _sender, current_a, enable = last[name]
-        assert crc_ok and current_a == 0.0 and enable == 0, name
+    cmds = [v for n, v in frames if n == "DRIVE_CMD"]  # the group command of both drives
+    assert any(v[5] == 1 for v in cmds)  # the drives were enabled before
+    crc_ok, _counter, _sender, current_x_a, current_y_a, enable = cmds[-1]
+    assert crc_ok and current_x_a == current_y_a == 0.0 and enable == 0
     estops = [v for n, v in frames if n == "ESTOP"]
     assert estops and estops[-1][3] == EstopReason.INTERNAL_ERROR
     i_estop = max(i for i, (n, _) in enumerate(frames) if n == "ESTOP")
-    assert all(v[3] == 0.0 for n, v in frames[i_estop:] if n.endswith("_CMD"))
+    assert all(v[3] == v[4] == 0.0 for n, v in frames[i_estop:] if n == "DRIVE_CMD")
 
 
 def test_unexpected_exception_outside_a_run_is_one_line(capsys, monkeypatch) -> None:

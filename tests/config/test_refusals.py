@@ -207,8 +207,10 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
         sub("command_delay_s: 0.0005", "command_delay_s: .inf"),
         "sim.command_delay_s: expected a finite number",
     ),
-    "heartbeats at 1 kHz": (
-        sub("heartbeat_period_s: 0.1", "heartbeat_period_s: 0.001"),
+    "heartbeats at 1 kHz on 800 kbit/s": (
+        lambda t: sub("bitrate: 1000000", "bitrate: 800000")(
+            sub("heartbeat_period_s: 0.1", "heartbeat_period_s: 0.001")(t)
+        ),
         "bus load",
     ),
     # keys

@@ -85,8 +85,7 @@ def test_no_current_command_exceeds_the_limit(hw: HwConfig, virtual_channel: str
             "tilt_rate_limit_dps": 1e6,
             "sensor_max_angle_deg": 1e6,
             "sensor_max_rate_dps": 1e6,
-            # the wire's full scale: never trips, and keeps the Position unwrap bound (§4.6)
-            "sensor_max_ball_speed_radps": 32.767,
+            "sensor_max_ball_speed_radps": 1e6,
             "max_tracking_error_m": 1e6,
             "arm_hold_s": 0.0,
         },

@@ -116,4 +116,4 @@ def test_yaw_drive_holds_the_heading_within_2_degrees_through_a_spin(
     assert abs(t["yaw_deg"]) <= 2.0
     assert np.abs(a["current_cmd_yaw"]).max() > 1.0  # the yaw drive did the holding
     assert set(np.unique(a["drive_state_yaw"][balancing])) == {1}  # enabled throughout
-    assert res.summary["bus_load"]["frames_per_cycle"] == 9  # SYNC, 5 answers, 3 commands
+    assert res.summary["bus_load"]["frames_per_cycle"] == 8  # SYNC, 5 answers, 2 commands

@@ -94,7 +94,7 @@ def test_real_time_sim_completes_1m_diag_through_a_host_freeze(
     assert np.all(a["lateness_ns"] >= 0) and np.all(a["compute_ns"] >= 0)
     assert np.median(a["compute_ns"]) > 0
     assert s["timing_us"]["compute"]["p50"] is not None
-    assert s["frames"]["logged"] >= 7 * s["cycles"]  # SYNC + 4 answers + 2 commands per cycle
+    assert s["frames"]["logged"] >= 6 * s["cycles"]  # SYNC + 4 answers + the group command
     assert {st["name"]: st["ok"] for st in s["rt_setup"]}["gc"]
     assert gc.isenabled()  # restored after the run
     # --sim's widened budgets are the named profile, recorded; config is the YAML's own

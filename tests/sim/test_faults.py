@@ -342,7 +342,7 @@ def test_spoofed_commands_from_a_foreign_sender(simulate, hw: HwConfig):
     for f in frames:
         mc = ctl.codec["DRIVE_CMD"]
         assert not ctl.decode(f)[0]  # fails the CRC over the controller's id …
-        crc_ok, counter, sender, current_x, current_y, enable = mc.decode(f.data, 15)
+        crc_ok, counter, _sender, current_x, current_y, enable = mc.decode(f.data, 15)
         assert crc_ok and counter == f.cycle % 16  # … looks like this cycle's command …
         assert mc.sender_of(f.data, range(16)) == 15  # … from a stranger
         assert 15 not in hw.can.nodes.values()

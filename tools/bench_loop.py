@@ -175,6 +175,7 @@ def main() -> int:
     ap.add_argument("--latency", action="store_true", help="only the SYNC → command section")
     args = ap.parse_args()
     if args.bus_load:
+        print_native_bus_load()
         print_odrive_bus_load()
         print_cia402_bus_load()
         return 0
@@ -230,22 +231,49 @@ def main() -> int:
         print(f"   in-process bus send: {100 * bus_share:4.1f} % of the wall time "
               f"({sends} sends, one frame copy per receiving handle)")  # fmt: skip
         sync_to_command(args.seconds, rt, log_dir)
-    cfg = load_config()
-    bl = bus_load(Codec.from_config(cfg), cfg)
-    print("\n## bus load per cycle (classic CAN, 11-bit ids)")
-    for f in bl["frames"]:
-        print(f"   {f['name']:<15} DLC {f['dlc']}  {f['bits']:3d} bits ({f['bits_worst']} stuffed)")
-    print(
-        f"   per cycle: {bl['bits_per_cycle']} bits nominal / {bl['bits_per_cycle_worst']} worst "
-        f"= {bl['cycle_time_us']:.0f}/{bl['cycle_time_us_worst']:.0f} µs at "
-        f"{bl['bitrate'] / 1e6:g} Mbit/s; + {bl['heartbeats_per_s']:.0f} heartbeats/s\n"
-        f"   load at {bl['rate_hz']:g} Hz: {bl['load_percent']:.1f} % nominal, "
-        f"{bl['load_percent_worst']:.1f} % worst case (1 kHz: "
-        f"{2 * bl['load_percent']:.1f} % / {2 * bl['load_percent_worst']:.1f} %)"
-    )
+    print_native_bus_load()
     print_odrive_bus_load()
     print_cia402_bus_load()
     return 0
+
+
+TARGET_1KHZ_WORST_PERCENT = 70.0  # issue 13: worst-case bus load at 1 kHz, heartbeats included
+
+
+def print_native_bus_load() -> None:
+    """Bus load of the native protocol (hw_config/ballbot.yaml) at 500 Hz and 1 kHz, with
+    and without the yaw drive; the 1 kHz line against the 70 % target (DESIGN §4.5)."""
+    cfg = load_config()
+    yaw = dataclasses.replace(
+        cfg,
+        can=dataclasses.replace(cfg.can, nodes={**cfg.can.nodes, "drive_z": 5}),
+        drive=dataclasses.replace(cfg.drive, yaw=True),
+    )
+    for title, c in (("", cfg), (", with the yaw drive (drive.yaw)", yaw)):
+        codec = Codec.from_config(c)
+        print(f"\n## bus load, native protocol (hw_config/ballbot.dbc){title}")
+        sched = codec.schedule
+        bl = sched.bus_load(codec, 500.0, c.can.bitrate, len(c.can.nodes), c.can.heartbeat_period_s)
+        for f in bl["frames"]:
+            print(
+                f"   {f['name']:<15} DLC {f['dlc']}  {f['bits']:3d} bits ({f['bits_worst']} stuffed)"
+            )
+        for rate in (500.0, 1000.0):
+            bl = sched.bus_load(
+                codec, rate, c.can.bitrate, len(c.can.nodes), c.can.heartbeat_period_s
+            )
+            line = (
+                f"   at {rate:g} Hz, {bl['bitrate'] / 1e6:g} Mbit/s: {bl['bits_per_cycle']} bits "
+                f"per cycle ({bl['bits_per_cycle_worst']} worst) + "
+                f"{bl['heartbeats_per_s']:.0f} heartbeats/s → {bl['load_percent']:.1f} % "
+                f"nominal, {bl['load_percent_worst']:.1f} % worst case"
+            )
+            if rate == 1000.0:
+                ok = bl["load_percent_worst"] <= TARGET_1KHZ_WORST_PERCENT
+                line += (
+                    f"  (target ≤ {TARGET_1KHZ_WORST_PERCENT:g} %: {'met' if ok else 'NOT met'})"
+                )
+            print(line)
 
 
 def print_cia402_bus_load() -> None:

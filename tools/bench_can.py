@@ -75,13 +75,14 @@ def bench_codec(args: argparse.Namespace) -> None:
         sig = {
             "CRC": data[0],
             "Counter": 5,
-            "Sender": 2,
+            **({} if mc.implicit_sender else {"Sender": 2}),  # implicit: in the CRC (§4.6)
             **dict(zip(mc.signal_names, values, strict=True)),
         }
         env |= {"db": db, "name": mc.name, "sig": sig, "fid": mc.frame_id}
         call = ", ".join(("5", "2", *names))
         enc_us = _best_us(f"enc({call})", env, args.repeat, args.run_time)
-        dec_us = _best_us("dec(data)", env, args.repeat, args.run_time)
+        dec_call = "dec(data, 2)" if mc.implicit_sender else "dec(data)"
+        dec_us = _best_us(dec_call, env, args.repeat, args.run_time)
         ct_enc = _best_us("db.encode_message(name, sig)", env, args.repeat, args.run_time)
         ct_dec = _best_us(
             "db.decode_message(fid, data, decode_choices=False)", env, args.repeat, args.run_time
@@ -107,7 +108,7 @@ def bench_codec(args: argparse.Namespace) -> None:
     period_us = 1e6 / cfg.control.rate_hz
     print(
         f"\nper control cycle: controller codec work {controller:.2f} µs"
-        f" (SYNC + 2 commands encoded, 4 sensor frames decoded), simulator side {plant:.2f} µs;"
+        f" (SYNC + the commands encoded, 4 sensor frames decoded), simulator side {plant:.2f} µs;"
         f" period {period_us:.0f} µs at {cfg.control.rate_hz:g} Hz"
     )
     sched = codec.schedule

@@ -37,7 +37,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from ballbot_rt.app.session import SessionOptions, bus_load, run_session  # noqa: E402
+from ballbot_rt.app.session import SessionOptions, run_session  # noqa: E402
 from ballbot_rt.config import load_config  # noqa: E402
 from ballbot_rt.planner.planfile import load_plan  # noqa: E402
 from ballbot_rt.protocol.codec import Codec  # noqa: E402

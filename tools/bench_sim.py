@@ -29,7 +29,7 @@ import can
 
 from ballbot_rt.config import HwConfig, load_config
 from ballbot_rt.protocol.codec import Codec
-from ballbot_rt.protocol.schedule import cycle_counter
+from ballbot_rt.protocol.schedule import COMMAND_ENABLE_SIGNAL, cycle_counter
 from ballbot_rt.sim.backend import make_plant
 from ballbot_rt.sim.nodes import SimulatedRobot
 from ballbot_rt.sim.plant import ImuSample
@@ -125,7 +125,7 @@ def bench_sim(args: argparse.Namespace) -> None:
         rows.append((f"physics, closed loop, {label}", us))
 
     # with the CAN nodes: the robot's share of a lockstep cycle (SYNC in, 4 answers out,
-    # 2 commands in), on a bus whose send/recv cost nothing, then on python-can virtual
+    # the group command in), on a bus whose send/recv cost nothing, then on python-can virtual
     codec = Codec.from_config(cfg)
     nodes = cfg.can.nodes
     sched = codec.schedule
@@ -146,7 +146,16 @@ def bench_sim(args: argparse.Namespace) -> None:
     def nodes_cycle(robot: SimulatedRobot, bus: NullBus) -> Callable[[int], None]:
         frames = [
             [sync.message(sync.encode(k, nodes["controller"]))]
-            + [c.message(c.encode(k, nodes["controller"], 0.5, 1)) for c in cmd]
+            + [
+                c.message(
+                    c.encode(
+                        k,
+                        nodes["controller"],
+                        *(1 if n == COMMAND_ENABLE_SIGNAL else 0.5 for n in c.signal_names),
+                    )
+                )
+                for c in cmd
+            ]
             for k in range(16)
         ]
 
@@ -154,11 +163,10 @@ def bench_sim(args: argparse.Namespace) -> None:
             q = bus.queue
             poll = robot.poll
             for i in range(n):
-                s, cx, cy = frames[cycle_counter(robot.sync_count + i)]
+                s, *commands = frames[cycle_counter(robot.sync_count + i)]
                 q.append(s)
                 poll()
-                q.append(cy)
-                q.append(cx)
+                q.extend(commands)
                 poll()
 
         return run
@@ -234,7 +242,7 @@ def bench_lockstep(args: argparse.Namespace) -> None:
     kt = cfg.limits.torque_per_amp_nm
     cpr = cfg.drive.encoder_counts_per_rev
     sched = codec.schedule
-    sync, cmd_x, cmd_y = (codec[n] for n in (sched.sync, *sched.commands))
+    sync, cmd = (codec[n] for n in (sched.sync, *sched.commands))  # cmd: the group command
     angles, rates, status_x, status_y = (codec[n] for n in sched.answers)
     status = {status_x.frame_id: 0, status_y.frame_id: 1}
     status_dec = {status_x.frame_id: status_x.decode, status_y.frame_id: status_y.decode}
@@ -243,7 +251,7 @@ def bench_lockstep(args: argparse.Namespace) -> None:
     ctl_id = nodes["controller"]
     print(
         "\n## lockstep over the virtual bus: minimal controller (SYNC → robot.poll → decode 4"
-        "\n   frames → state feedback → 2 commands → robot.poll), cycles per second\n"
+        "\n   frames → state feedback → the group command → robot.poll), cycles per second\n"
     )
     rows = []
     cases = [
@@ -258,14 +266,15 @@ def bench_lockstep(args: argparse.Namespace) -> None:
         robot = SimulatedRobot(rbus, cfg, lockstep=True, codec=codec)
         msgs = {
             "sync": can.Message(arbitration_id=sync.frame_id, is_extended_id=False, data=bytes(2)),
-            "x": can.Message(arbitration_id=cmd_x.frame_id, is_extended_id=False, data=bytes(5)),
-            "y": can.Message(arbitration_id=cmd_y.frame_id, is_extended_id=False, data=bytes(5)),
+            "cmd": can.Message(
+                arbitration_id=cmd.frame_id, is_extended_id=False, data=bytes(cmd.dlc)
+            ),
         }
         state = {"k": 0}
 
         def run(n: int, cbus=cbus, robot=robot, listener=listener, msgs=msgs, state=state) -> None:
             recv, send, poll = cbus.recv, cbus.send, robot.poll
-            ms, mx, my = msgs["sync"], msgs["x"], msgs["y"]
+            ms, mc = msgs["sync"], msgs["cmd"]
             for _ in range(n):
                 k = state["k"]
                 state["k"] = k + 1
@@ -279,21 +288,23 @@ def bench_lockstep(args: argparse.Namespace) -> None:
                 while (m := recv(0.0)) is not None:
                     fid = m.arbitration_id
                     if fid == ang_id:
-                        _, _, _, p, r, _ = angles.decode(m.data)
+                        _, _, _, p, r, *_ = angles.decode(m.data)
                         phi[0], phi[1] = p * deg, r * deg
                     elif fid == rate_id:
-                        _, _, _, p, r = rates.decode(m.data)
+                        _, _, _, p, r, *_ = rates.decode(m.data)
                         dphi[0], dphi[1] = p * deg, r * deg
                     elif fid in status:
                         v = status_dec[fid](m.data)
                         a = status[fid]
                         th[a] = v[3] * 2.0 * math.pi / cpr
                         dth[a] = v[4]
-                for axis, mm, mc in ((0, mx, cmd_x), (1, my, cmd_y)):
+                amps = [0.0, 0.0]
+                for axis in (0, 1):
                     tau = K_TEST[0] * th[axis] + K_TEST[1] * phi[axis]
                     tau += K_TEST[2] * dth[axis] + K_TEST[3] * dphi[axis]
-                    mm.data = mc.encode(k, ctl_id, tau / kt, 1)
-                    send(mm)
+                    amps[axis] = tau / kt
+                mc.data = cmd.encode(k, ctl_id, amps[0], amps[1], 1)
+                send(mc)
                 poll()
                 if listener is not None:
                     while listener.recv(0.0) is not None:
@@ -312,7 +323,7 @@ def bench_lockstep(args: argparse.Namespace) -> None:
             f"  {period_us / us:5.1f}× real time at {cfg.control.rate_hz:g} Hz"
         )
     print(
-        "\n(7 frames per cycle plus 3 heartbeats every 50 cycles; the listener is a third"
+        "\n(6 frames per cycle plus 3 heartbeats every 50 cycles; the listener is a third"
         "\nhandle that drains the channel like the runtime's can.log writer;"
         "\ntarget ≥ 20× real time = ≤ 100 µs per cycle)"
     )

@@ -62,9 +62,15 @@ def test_own_messages(hw: HwConfig, codec: Codec, own: bool) -> None:
         assert len(mine) == (1 if own else 0)
 
 
+def _decode(mc, data, sender: int) -> tuple:
+    """``decode`` checked against ``sender`` where it is implicit (docs/DESIGN.md §4.6)."""
+    return mc.decode(data, sender) if mc.implicit_sender else mc.decode(data)
+
+
 def test_codec_frames_round_trip_over_the_kernel(hw: HwConfig, codec: Codec) -> None:
     rng = random.Random(3)
     sent = {}
+    senders: dict[int, int] = {}
     with vcan_bus(hw) as tx, vcan_bus(hw) as rx:
         drain(rx)
         for mc in codec:
@@ -74,14 +80,17 @@ def test_codec_frames_round_trip_over_the_kernel(hw: HwConfig, codec: Codec) -> 
                 else rng.randint(s.raw_min, s.raw_max)
                 for s in mc.signals
             ]
-            data = mc.encode(rng.randrange(16), rng.randrange(1, 16), *values)
-            sent[mc.frame_id] = mc.decode(data)
+            sender = rng.randrange(1, 16)
+            data = mc.encode(rng.randrange(16), sender, *values)
+            senders[mc.frame_id] = sender
+            sent[mc.frame_id] = _decode(mc, data, sender)
             tx.send(mc.message(data))
         received = {}
         for _ in range(len(sent)):
             msg = rx.recv(timeout=RECV_TIMEOUT_S)
             assert msg is not None
-            received[msg.arbitration_id] = codec.by_id[msg.arbitration_id].decode(msg.data)
+            fid = msg.arbitration_id
+            received[fid] = _decode(codec.by_id[fid], msg.data, senders[fid])
         assert received == sent
         assert all(v[0] is True for v in received.values())
 

@@ -193,6 +193,9 @@ def read_can_log(path: Path, db: cantools.database.can.Database, codec: Codec) -
             try:
                 m = db.get_message_by_frame_id(msg.arbitration_id)
                 signals = m.decode(key[1], decode_choices=True)
+                if "Sender" not in signals:  # implicit sender: in the CRC (DESIGN §4.6)
+                    who = codec.by_id[msg.arbitration_id].sender_of(key[1], range(16))
+                    signals["Sender"] = who
             except Exception as exc:
                 raise AssertionError(
                     f"{path} frame {i + 1}: {msg} does not decode: {exc}"
@@ -260,7 +263,7 @@ def test_controller_and_simulator_processes_reach_the_goal(
         kinds = Counter(f.name for f in frames)
         assert set(kinds) == {m.name for m in db.messages} - {"ESTOP"} - _YAW_DRIVE_MESSAGES
         cycles = s["cycles"]
-        assert kinds["SYNC"] == kinds["DRIVE_X_CMD"] == kinds["DRIVE_Y_CMD"] == cycles
+        assert kinds["SYNC"] == kinds["DRIVE_CMD"] == cycles  # the group command
         for name in ("IMU_ANGLES", "IMU_RATES", "DRIVE_X_STATUS", "DRIVE_Y_STATUS"):
             assert kinds[name] == n_sync, name
 
@@ -273,7 +276,7 @@ def test_killing_the_simulator_faults_the_controller(
 ) -> None:
     """SIGKILL the simulator mid-TRACK: sensor_timeout → FAULT, safe state, exit 3."""
     rate = cfg.control.rate_hz
-    bus = listener(codec, "DRIVE_X_CMD")
+    bus = listener(codec, "DRIVE_CMD")
     with cli_processes(tmp_path) as procs:
         sim = start_sim(procs, tmp_path, lockstep=True)
         ctl = start_controller(procs, tmp_path, "run", "--plan", str(short_plan.path))
@@ -282,7 +285,7 @@ def test_killing_the_simulator_faults_the_controller(
         receive_until(
             bus,
             db,
-            lambda _n, sig: sig["Enable"] == 1 and sig["Current"] != 0.0,
+            lambda _n, sig: sig["Enable"] == 1 and sig["CurrentX"] != 0.0,
             timeout_s=START_TIMEOUT_S,
             alive=(sim, ctl),
             what="balancing currents",
@@ -327,8 +330,11 @@ def test_killing_the_simulator_faults_the_controller(
         assert all(str(frames[i].signals["Reason"]) == "SENSOR_TIMEOUT" for i in estops)
         last_sensor = max(i for i, f in enumerate(frames) if f.name == "IMU_ANGLES")
         assert estops[0] > last_sensor
-        after = [f for f in frames[estops[0] :] if f.name in ("DRIVE_X_CMD", "DRIVE_Y_CMD")]
-        assert after and all(f.signals["Enable"] == 0 and f.signals["Current"] == 0 for f in after)
+        after = [f for f in frames[estops[0] :] if f.name == "DRIVE_CMD"]
+        assert after and all(
+            f.signals["Enable"] == 0 and f.signals["CurrentX"] == f.signals["CurrentY"] == 0
+            for f in after
+        )
 
 
 def test_killing_the_controller_trips_the_drive_watchdog(
@@ -401,7 +407,7 @@ def test_foreign_command_sender_is_detected_over_vcan(
     from ballbot_rt.sim.nodes import SimulatedRobot
 
     spoof_at_s = 0.2
-    ids = [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_X_CMD", "DRIVE_Y_CMD")]
+    ids = [codec[n].frame_id for n in ("ESTOP", "SYNC", "DRIVE_CMD")]
     robot_bus = open_bus(cfg.can, interface="socketcan", channel=VCAN, can_filters=id_filters(ids))
     robot = SimulatedRobot(
         robot_bus, cfg, lockstep=True, faults=[f"spoof@{spoof_at_s}:sender=9"], codec=codec
@@ -436,7 +442,7 @@ def test_foreign_command_sender_is_detected_over_vcan(
     spoofed = [
         i
         for i, f in enumerate(frames)
-        if f.name in ("DRIVE_X_CMD", "DRIVE_Y_CMD") and f.signals["Sender"] == 9
+        if f.name == "DRIVE_CMD" and f.signals["Sender"] == 9  # its CRC fits node 9
     ]
     estops = [i for i, f in enumerate(frames) if f.name == "ESTOP"]
     assert spoofed and estops and spoofed[0] < estops[0]

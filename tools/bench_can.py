@@ -75,7 +75,7 @@ def bench_codec(args: argparse.Namespace) -> None:
         sig = {
             "CRC": data[0],
             "Counter": 5,
-            **({} if mc.implicit_sender else {"Sender": 2}),  # implicit: in the CRC (§4.6)
+            **({} if mc.implicit_sender else {"Sender": 2}),  # implicit: in the CRC (§4.5)
             **dict(zip(mc.signal_names, values, strict=True)),
         }
         env |= {"db": db, "name": mc.name, "sig": sig, "fid": mc.frame_id}

@@ -242,7 +242,7 @@ TARGET_1KHZ_WORST_PERCENT = 70.0  # issue 13: worst-case bus load at 1 kHz, hear
 
 def print_native_bus_load() -> None:
     """Bus load of the native protocol (hw_config/ballbot.yaml) at 500 Hz and 1 kHz, with
-    and without the yaw drive; the 1 kHz line against the 70 % target (DESIGN §4.5)."""
+    and without the yaw drive; the 1 kHz line against the 70 % target (docs/DESIGN.md §4.5)."""
     cfg = load_config()
     yaw = dataclasses.replace(
         cfg,

@@ -136,7 +136,7 @@ def check_bus(
                 st["crc_errors"] += 1
                 continue
             crc_ok, counter, sender = values[0], values[1], values[2]
-            if not crc_ok and mc.implicit_sender:  # sender in the CRC (docs/DESIGN.md §4.6)
+            if not crc_ok and mc.implicit_sender:  # sender in the CRC (docs/DESIGN.md §4.5)
                 who = mc.sender_of(msg.data, sorted(set(cfg.can.nodes.values())))
                 if who is not None:
                     crc_ok, sender = True, who

@@ -386,7 +386,7 @@ def read_can_log(
 
 def _sender(mc: MessageCodec, data: bytes, me: int) -> int:
     if mc.implicit_sender:
-        # The sender is in the CRC only (docs/DESIGN.md §4.6): a frame on our id whose CRC
+        # The sender is in the CRC only (docs/DESIGN.md §4.5): a frame on our id whose CRC
         # fits another node is a spoofer's; one that fits no node is ours, corrupted (a
         # tampered log) — like a corrupted frame of ours with an explicit Sender nibble.
         who = mc.sender_of(data, (me, *range(16)))

@@ -26,7 +26,7 @@ Semantics (``tests/protocol/test_codec.py`` proves them equal to cantools):
   not bytes-like) raises :class:`ProtocolError`; a bad CRC does not raise, it is
   reported as ``crc_ok = False`` for the E2E classification (:mod:`.e2e`).
 
-Implicit sender (docs/DESIGN.md §4.6): a message whose DBC header has no ``Sender``
+Implicit sender (docs/DESIGN.md §4.5): a message whose DBC header has no ``Sender``
 signal carries only CRC and Counter (bits 0..11; the payload may start at bit 12). Its
 sender's 4-bit node id is folded into the CRC instead of sent — one more CRC byte after
 the data ID (AUTOSAR E2E "implicit data ID"): ``encode(counter, sender, ...)`` keeps its

@@ -57,7 +57,7 @@ ROLE_NAMES: Mapping[str, str] = {
     "imu_rates": "IMU_RATES",
     "drive_x_status": "DRIVE_X_STATUS",
     "drive_y_status": "DRIVE_Y_STATUS",
-    "drive_cmd": "DRIVE_CMD",  # the x and y drives' group command (docs/DESIGN.md §4.6)
+    "drive_cmd": "DRIVE_CMD",  # the x and y drives' group command (docs/DESIGN.md §4.5)
 }
 
 
@@ -135,7 +135,7 @@ OPTIONAL_COMMANDS: Mapping[str, str] = {YAW_DRIVE: "DRIVE_Z_CMD"}
 
 def position_wrap_counts(codec: Codec) -> int:
     """Encoder counts after which the drives' Position field wraps (2^bits, from the DBC;
-    docs/DESIGN.md §4.6): the x drive's status, its first measurement signal."""
+    docs/DESIGN.md §4.5): the x drive's status, its first measurement signal."""
     status = codec[ROLE_NAMES["drive_x_status"]]
     name = MEASUREMENT_SIGNALS["drive_x"][0]
     return 1 << next(s.length_bits for s in status.signals if s.name == name)

@@ -8,7 +8,7 @@ answer → :meth:`collect` / :meth:`drain` receive and classify the frames into 
 Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATUS``):
 
 1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted.
-   A drive status carries its sender implicitly (in the CRC, docs/DESIGN.md §4.6): a frame
+   A drive status carries its sender implicitly (in the CRC, docs/DESIGN.md §4.5): a frame
    of another node fails the CRC, so it counts as a CRC error (the budget stops the robot),
    not as ``wrong_sender`` — a CRC that fits another node's id cannot be told from a
    corrupted frame (1 in 256 corrupted frames fits any given id);
@@ -21,7 +21,7 @@ Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATU
 
 A frame is *fresh* (used for control) when 1–4 pass. A drive's Position is the encoder
 count modulo 2^12 (the DBC field's width): each fresh one is unwrapped against the last
-(the shortest way round; §4.6 bounds ball speed × gap so that this is unambiguous). The echo proves freshness, so when
+(the shortest way round; §4.5 bounds ball speed × gap so that this is unambiguous). The echo proves freshness, so when
 the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
 ``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
 re-synchronised on that frame instead of being rejected forever.
@@ -175,7 +175,7 @@ class CycleFrames:
 
 def check_unwrap_bound(cfg: HwConfig, codec: Codec) -> None:
     """Refuse a config whose fastest plausible ball could move half the wrapping
-    Position's range between two fresh samples (docs/DESIGN.md §4.6)."""
+    Position's range between two fresh samples (docs/DESIGN.md §4.5)."""
     half_counts = position_wrap_counts(codec) // 2
     s = cfg.safety
     half_rad = half_counts * _TWO_PI / cfg.drive.encoder_counts_per_rev
@@ -266,7 +266,7 @@ class ControllerLink:
                 f"{codec.dbc_path}: the drive commands' fields are {list(sched.command_fields)},"
                 f" the link sends {layout}"
             )
-        # Position unwrapping (docs/DESIGN.md §4.6): the field's modulus, per drive the last
+        # Position unwrapping (docs/DESIGN.md §4.5): the field's modulus, per drive the last
         # raw count and the unwrapped count (starting at 0: the first sample is its own value)
         wrap = position_wrap_counts(codec)
         self._pos_half = wrap // 2
@@ -411,7 +411,7 @@ class ControllerLink:
 
     def _unwrap(self, axis: int, raw: int) -> int:
         """The drive's encoder count from its wrapped Position: the step since the last
-        fresh one, taken the shortest way round the field's 2^n counts (§4.6)."""
+        fresh one, taken the shortest way round the field's 2^n counts (§4.5)."""
         half = self._pos_half
         step = ((raw - self._pos_raw[axis] + half) & self._pos_mask) - half
         self._pos_raw[axis] = raw
@@ -474,7 +474,7 @@ class ControllerLink:
         if values[0]:
             sender = values[2]
         else:
-            # Implicit sender (§4.6): another node's frame fails our CRC. On an id only we
+            # Implicit sender (§4.5): another node's frame fails our CRC. On an id only we
             # send, any node's valid frame is foreign — tried on the error path; elsewhere
             # a CRC that fits another node cannot be told from corruption: a CRC error.
             who = mc.sender_of(msg.data, _ANY_NODE) if kind == _K_OWN else None

@@ -9,7 +9,7 @@ Protocol (docs/ARCHITECTURE.md, hw_config/ballbot.dbc). Per SYNC from the contro
 2. runs the drives' checks (watchdog, fall, injected drive faults);
 3. answers ``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_X_STATUS``, ``DRIVE_Y_STATUS``, each
    echoing the SYNC counter with a valid E2E CRC (over its node id: the drive status
-   carries it implicitly, the IMU frames as the Sender nibble; docs/DESIGN.md §4.6);
+   carries it implicitly, the IMU frames as the Sender nibble; docs/DESIGN.md §4.5);
 4. sends the heartbeats that are due (every ``can.heartbeat_period_s``; lockstep: in
    simulated time, real time: on the monotonic clock).
 
@@ -194,7 +194,7 @@ class SimulatedRobot:
         self._pos_mod = position_wrap_counts(c)
         self._pos_half = self._pos_mod // 2
         # command frame id → (index in _m_cmd, ((axis, current index, enable index), …)):
-        # each drive takes the current of its own field of a group command (§4.6)
+        # each drive takes the current of its own field of a group command (§4.5)
         fields: dict[str, list[tuple[int, int, int]]] = {}
         for axis, (name, i_current, i_enable) in enumerate(sched.command_fields):
             fields.setdefault(name, []).append((axis, i_current, i_enable))

@@ -46,7 +46,7 @@ def test_config_check_and_run_summary_use_the_same_number(hw: HwConfig) -> None:
     summary = bus_load(Codec.from_config(hw), hw)
     assert summary["load_percent_worst"] == pytest.approx(
         34.84, abs=0.01
-    )  # IMU frames 8 + 8, drive status 6 + 6, group command 6 bytes (§4.6)
+    )  # IMU frames 8 + 8, drive status 6 + 6, group command 6 bytes (§4.5)
     # the bitrate at which the loader starts refusing is where the summary crosses 70 %
     limit_bitrate = summary["load_percent_worst"] / 100.0 * hw.can.bitrate / MAX_WORST_CASE_LOAD
     for bitrate, ok in ((int(limit_bitrate) + 1, True), (int(limit_bitrate) - 1, False)):

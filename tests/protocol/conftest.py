@@ -46,7 +46,7 @@ def e2e_ref(db, crc_ref) -> Callable[[str, bytes], int]:
     def ref(name: str, data: bytes, sender: int | None = None) -> int:
         m = db.get_message_by_name(name)
         data_id = m.dbc.attributes["E2EDataID"].value
-        # no Sender signal: the sender's node id is one CRC byte after the data ID (§4.6)
+        # no Sender signal: the sender's node id is one CRC byte after the data ID (§4.5)
         implicit = all(s.name != "Sender" for s in m.signals)
         if implicit and sender is None:
             raise AssertionError(f"{name}: implicit sender: the reference needs the sender")

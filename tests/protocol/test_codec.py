@@ -48,7 +48,7 @@ def payload_signals(db, name: str) -> list[Any]:
 
 
 def implicit(db, name: str) -> bool:
-    """No Sender signal: the sender is folded into the CRC (docs/DESIGN.md §4.6)."""
+    """No Sender signal: the sender is folded into the CRC (docs/DESIGN.md §4.5)."""
     return all(s.name != "Sender" for s in db.get_message_by_name(name).signals)
 
 
@@ -251,7 +251,7 @@ def test_implicit_sender_a_frame_of_another_node_fails_the_crc(
 ) -> None:
     """The sender is not on the wire but in the CRC: a frame a node encoded with its own
     id fails the check against any other id, whatever the payload, and sender_of names it
-    (docs/DESIGN.md §4.6: this replaces the Sender nibble's check)."""
+    (docs/DESIGN.md §4.5: this replaces the Sender nibble's check)."""
     mc = codec[name]
     assert mc.implicit_sender and implicit(db, name)
     values = [draw.draw(physical_values(s)) for s in payload_signals(db, name)]

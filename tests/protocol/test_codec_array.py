@@ -35,7 +35,7 @@ def test_decode_array_equals_decode_for_every_message(codec: Codec) -> None:
     rng = np.random.default_rng(12)
     for mc in codec:
         frames = _frames(codec, mc, rng)
-        # implicit sender (docs/DESIGN.md §4.6): checked against the bound node, or a given one
+        # implicit sender (docs/DESIGN.md §4.5): checked against the bound node, or a given one
         sender = None if not mc.implicit_sender or mc.sender_id is not None else 5
         got = mc.decode_array(frames, sender)
         assert len(got) == 3 + len(mc.signals)

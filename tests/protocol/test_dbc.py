@@ -36,7 +36,7 @@ SPEC: dict[str, tuple[int, dict[str, tuple[int, int, bool, float, str]]]] = {
         },
     ),
 }
-# The drive frames carry their sender implicitly (in the CRC, docs/DESIGN.md §4.6): no
+# The drive frames carry their sender implicitly (in the CRC, docs/DESIGN.md §4.5): no
 # Sender nibble, the payload starts at bit 12.
 SPEC["DRIVE_CMD"] = (  # the x and y drives' group command
     6,
@@ -217,7 +217,7 @@ def test_ranges_cover_what_the_robot_can_do(db, hw: HwConfig) -> None:
     ball_rate_radps = hw.limits.max_speed_mps / hw.model.r_ball_m
     assert sig("DRIVE_X_STATUS", "Velocity").maximum > 2 * ball_rate_radps
     assert sig("DRIVE_X_STATUS", "Velocity").maximum > hw.safety.sensor_max_ball_speed_radps
-    # The Position wraps (docs/DESIGN.md §4.6): the fastest plausible ball moves less than
+    # The Position wraps (docs/DESIGN.md §4.5): the fastest plausible ball moves less than
     # half the wrap between two fresh samples — sensor_timeout_cycles + 1 periods — at 500 Hz
     # and at 1 kHz, so the controller's shortest-way unwrapping is unambiguous.
     pos = sig("DRIVE_X_STATUS", "Position")

@@ -63,7 +63,7 @@ def test_own_messages(hw: HwConfig, codec: Codec, own: bool) -> None:
 
 
 def _decode(mc, data, sender: int) -> tuple:
-    """``decode`` checked against ``sender`` where it is implicit (docs/DESIGN.md §4.6)."""
+    """``decode`` checked against ``sender`` where it is implicit (docs/DESIGN.md §4.5)."""
     return mc.decode(data, sender) if mc.implicit_sender else mc.decode(data)
 
 

@@ -193,7 +193,7 @@ def read_can_log(path: Path, db: cantools.database.can.Database, codec: Codec) -
             try:
                 m = db.get_message_by_frame_id(msg.arbitration_id)
                 signals = m.decode(key[1], decode_choices=True)
-                if "Sender" not in signals:  # implicit sender: in the CRC (DESIGN §4.6)
+                if "Sender" not in signals:  # implicit sender: in the CRC (docs/DESIGN.md §4.5)
                     who = codec.by_id[msg.arbitration_id].sender_of(key[1], range(16))
                     signals["Sender"] = who
             except Exception as exc:

@@ -106,7 +106,7 @@ def test_late_corrupt_wrong_sender_and_foreign_frames(pair, codec: Codec, hw: Hw
 
 
 def test_drive_status_from_another_node_fails_its_crc(pair, codec: Codec, hw: HwConfig) -> None:
-    """The drive status carries its sender in the CRC only (docs/DESIGN.md §4.6): a frame
+    """The drive status carries its sender in the CRC only (docs/DESIGN.md §4.5): a frame
     another node sends on DRIVE_X_STATUS — the y drive's id, the IMU's, ours, a stranger's —
     is never fresh and counts as a CRC error (not as wrong_sender: a CRC that fits another
     id cannot be told from corruption)."""

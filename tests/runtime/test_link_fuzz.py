@@ -87,7 +87,7 @@ def _message(spec: tuple, codec: Codec, hw: HwConfig, k: int) -> can.Message:
     _, which, bits, mode, counter, sender = spec
     mc = codec.messages[which % len(codec.messages)]
     if mode == "any":
-        data = mc.with_crc(bits[: mc.dlc], sender)  # implicit sender: its CRC (§4.6)
+        data = mc.with_crc(bits[: mc.dlc], sender)  # implicit sender: its CRC (§4.5)
     else:
         # The header right: garbage values get past CRC, sender and counter checks.
         own = {"IMU_ANGLES": "imu", "IMU_RATES": "imu", "DRIVE_X_STATUS": "drive_x",

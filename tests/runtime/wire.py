@@ -55,7 +55,7 @@ def wire_cycles(cfg: HwConfig, run_dir: Path) -> list[WireCycle]:
                 sig = m.decode(bytes(msg.data), decode_choices=False)
             except Exception:
                 continue  # a frame the simulator corrupted on purpose
-            if "Sender" not in sig:  # implicit sender (docs/DESIGN.md §4.6): in the CRC
+            if "Sender" not in sig:  # implicit sender (docs/DESIGN.md §4.5): in the CRC
                 sig["Sender"] = codec[m.name].sender_of(bytes(msg.data), range(16))
             if m.name == "SYNC" and sig["Sender"] == controller:
                 cycles.append(WireCycle(int(sig["Counter"])))

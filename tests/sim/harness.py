@@ -53,7 +53,7 @@ class Controller:
         self.k = 0  # next SYNC index
         self.frames: list[Frame] = []
         self.cpr = cfg.drive.encoder_counts_per_rev
-        # the drives' Position wraps at its field's width (docs/DESIGN.md §4.6): unwrapped here
+        # the drives' Position wraps at its field's width (docs/DESIGN.md §4.5): unwrapped here
         pos = next(s for s in self.codec["DRIVE_X_STATUS"].signals if s.name == "Position")
         self._pos_mod = 1 << pos.length_bits
         self._pos_last = [0, 0]

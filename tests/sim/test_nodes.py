@@ -68,7 +68,7 @@ def test_answers_each_sync_with_its_four_frames(pair, db):
                 f.frame_id, f.data, decode_choices=False
             )  # cantools agrees on the content
             assert ref["Counter"] == k % 16
-            if f.name.startswith("DRIVE_"):  # implicit sender: in the CRC (DESIGN §4.6)
+            if f.name.startswith("DRIVE_"):  # implicit sender: in the CRC (docs/DESIGN.md §4.5)
                 assert "Sender" not in ref
                 assert ctl.codec[f.name].sender_of(f.data, range(16)) == sender_of[f.name]
             else:

@@ -294,7 +294,7 @@ def test_implicit_sender_unbound_decode_needs_the_sender() -> None:
 
 
 def test_frames_of_one_message_fail_the_crc_of_another(codec: Codec) -> None:
-    """Distinct data IDs: a DRIVE_X_CMD payload under DRIVE_Y_CMD's id is rejected, etc."""
+    """Distinct data IDs: a DRIVE_CMD payload under DRIVE_X_STATUS's id is rejected, etc."""
     for a in codec:
         for b in codec:
             if a is b or a.dlc != b.dlc:

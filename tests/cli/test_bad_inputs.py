@@ -159,6 +159,22 @@ def test_balance_longer_than_the_telemetry_bound_at_a_high_rate(
     assert_refused(capsys, rt_cli.main, argv, "MiB of telemetry, more than the 256 MiB", tmp_path)
 
 
+def test_timeout_too_long_for_the_wrapping_drive_position(
+    capsys, tmp_path: Path, hw, monkeypatch
+) -> None:
+    """The drives' 12-bit Position wraps every 4096 counts (docs/DESIGN.md §4.5): a YAML that
+    lets the fastest plausible ball turn half of it between two fresh samples is refused
+    before the bus opens — one line, exit 2, no run dir."""
+    from ..runtime.conftest import tweak
+
+    slow = tweak(hw, safety={"sensor_timeout_cycles": 13})  # 30 rad/s · 14 / 500 Hz > π/4
+    monkeypatch.setattr("ballbot_rt.cli.run_cmd.load_robot_config", lambda _path: slow)
+    argv = [*BAL, "--duration", "1", "--log-dir", str(tmp_path / "runs")]
+    assert_refused(
+        capsys, rt_cli.main, argv, "safety.sensor_timeout_cycles: the drives' Position", tmp_path
+    )
+
+
 # --- ballbot-plan ------------------------------------------------------------------------------
 
 PLAN_CASES: dict[str, tuple[list[str], str]] = {

@@ -125,6 +125,31 @@ def test_drive_status_from_another_node_fails_its_crc(pair, codec: Codec, hw: Hw
     assert link.frames.fresh[2] and link.frames.crc_errors == 0
 
 
+def test_unwrap_bound(codec: Codec, hw: HwConfig) -> None:
+    """sensor_max_ball_speed · (sensor_timeout_cycles + 1) / rate < half the wrap (π/4 rad
+    at 16384 counts/rev): the committed YAML at 500 Hz and 1 kHz passes, 12 timeout cycles
+    at 500 Hz pass (0.78 rad), 13 do not, nor the defaults at 200 Hz."""
+    from ballbot_rt.errors import ConfigError
+    from ballbot_rt.protocol.schedule import position_wrap_counts
+    from ballbot_rt.runtime.link import check_unwrap_bound
+
+    from .conftest import tweak
+
+    assert position_wrap_counts(codec) == 4096
+    for cfg in (
+        hw,
+        tweak(hw, control={"rate_hz": 1000.0}),
+        tweak(hw, safety={"sensor_timeout_cycles": 12}),
+    ):
+        check_unwrap_bound(cfg, codec)
+    for cfg in (
+        tweak(hw, safety={"sensor_timeout_cycles": 13}),
+        tweak(hw, control={"rate_hz": 200.0}),
+    ):
+        with pytest.raises(ConfigError, match="not below half the wrap"):
+            check_unwrap_bound(cfg, codec)
+
+
 def test_wrapping_position_is_unwrapped(pair, codec: Codec, hw: HwConfig) -> None:
     """The 12-bit Position wraps every 4096 counts; the link follows the shortest step
     (< 2048 counts between fresh samples), over several turns either way."""

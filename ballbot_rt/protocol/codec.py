@@ -104,7 +104,7 @@ class MessageCodec:
     """Encoder/decoder of one message; ``encode``/``decode`` are generated functions."""
 
     encode: Callable[..., bytes]
-    decode: Callable[[bytes | bytearray], tuple[Any, ...]]
+    decode: Callable[..., tuple[Any, ...]]  # (data) or, implicit sender, (data, sender)
 
     def __init__(
         self,

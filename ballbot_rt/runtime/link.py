@@ -3,7 +3,8 @@
 Per cycle k: :meth:`ControllerLink.send_sync` (counter k mod 16) → the IMU and drives
 answer → :meth:`collect` / :meth:`drain` receive and classify the frames into the reused
 :class:`CycleFrames` → the loop computes → :meth:`send_commands` (the group command
-``DRIVE_CMD`` of the x and y drives, ``DRIVE_Z_CMD`` with the yaw drive; same counter). Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
+``DRIVE_CMD`` of the x and y drives, ``DRIVE_Z_CMD`` with the yaw drive; same counter).
+Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
 
 Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATUS``):
 
@@ -21,7 +22,8 @@ Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATU
 
 A frame is *fresh* (used for control) when 1–4 pass. A drive's Position is the encoder
 count modulo 2^12 (the DBC field's width): each fresh one is unwrapped against the last
-(the shortest way round; §4.5 bounds ball speed × gap so that this is unambiguous). The echo proves freshness, so when
+(the shortest way round; §4.5 bounds ball speed × gap so that this is unambiguous).
+The echo proves freshness, so when
 the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
 ``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
 re-synchronised on that frame instead of being rejected forever.

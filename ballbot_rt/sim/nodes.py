@@ -35,7 +35,8 @@ Heartbeats before that report PRE_OPERATIONAL (real time only; lockstep time doe
 run before the first SYNC).
 
 Sensors: IMU = :class:`~.plant.ImuModel` (noise, bias, latency), pitch = φ_x, roll = φ_y;
-drive position = encoder counts of θ (floor, wrapped at the Position field's 12 bits), velocity = θ̇ of the plant.
+drive position = encoder counts of θ (floor, wrapped at the Position field's 12 bits),
+velocity = θ̇ of the plant.
 """
 
 from __future__ import annotations

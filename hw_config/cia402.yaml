@@ -66,13 +66,13 @@ control:
     enabled: true
     breakaway_nm: 4.39        # D̂_c for the predicted stop (identify on hardware)
     hold_nm: 4.2              # held while stuck: below break-away
-    pulse_nm: 1.0             # push: this above the hold
+    pulse_nm: 0.7             # push: this above the hold (D̂ learned, raised if stuck)
     brake_nm: 0.3             # brake: this below the hold
     trigger_radps: 6.0e-4     # |u| that fires (the observer's noise is ~1e-4)
     reset_radps: 2.5e-4       # |u| a push leaves, the same way: the next fall is that way
     reverse_radps: 1.0e-4     # … when it turns the walk back (slower fall: the hold ramps)
     abort_radps: 0.02
-    band_m: 0.0025            # turn the walk back beyond this from the station
+    band_m: 0.002             # turn the walk back beyond this from the station
     exit_band_m: 0.0045       # hand back to the continuous law beyond this
     ramp_nm_per_s: 8.0        # hold reversal: ~1 s for 8.4 N·m (slow: effort, not buzz)
     observer_hz: 1.0

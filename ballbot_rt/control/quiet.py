@@ -23,8 +23,20 @@ u* = ±``reset_radps`` is chosen so the next fall goes the same way (the hold ne
 reverse: each event moves the ball a fraction of a millimetre that way) until the ball is
 ``band_m`` from the station; then u* changes sign, and once the fall shows it has turned
 (|u| over half the trigger) the hold ramps over at ``ramp_nm_per_s``. Anything unusual — the plan moving, |u| over ``abort_radps``, the ball
-beyond ``exit_band_m``, a slip while holding, a push that does not break away — hands back to
-the continuous law (:mod:`.laws`), which runs every cycle underneath.
+beyond ``exit_band_m``, a slip while holding, a push that does not break away at the pulse's
+limit — hands back to the continuous law (:mod:`.laws`), which runs every cycle underneath;
+it takes over again once the joint has stuck for ``enter_s`` with |u| below 3 × the trigger
+(a late fire) and the ball within ``exit_band_m``.
+
+The law keeps an estimate D̂ of the joint's friction (from ``breakaway_nm``; it survives
+hand-backs). Each brake measures it: sliding, θ̈ = a (|τ_brake| − D_c), so the brake's mean
+deceleration gives D_c, and D̂ moves ``D_GAIN`` of the way there — the brake's predicted
+stop uses D̂. A hold |h| that slips shows D_c < |h|: D̂ ≤ |h|, and the hold drops to |h| less
+the configured margin (``breakaway_nm`` − ``hold_nm``) for good. A push still stuck after
+``PUSH_STUCK_N`` cycles shows D_c > |h| + pulse: D̂ is raised to that, and the push goes on
+with a larger pulse (up to ``PULSE_MAX_FACTOR`` × ``pulse_nm``, then it hands back). Without
+these a joint 10 % weaker than the hold, or stronger than the push, chatters between
+take-over and hand-back or never takes over again.
 
 Pure: plain floats and ints, no clock (dt = 1/rate_hz), no I/O, nothing allocated in ``step``.
 """
@@ -41,6 +53,12 @@ __all__ = ["BRAKE", "HOLD", "OFF", "PUSH", "QuietParams", "QuietRest"]
 OFF, HOLD, PUSH, BRAKE = 0, 1, 2, 3  # mode: continuous law; holding; pushing; braking
 ARM_FRACTION = 0.5  # |u| over this × trigger turns the hold towards the fall
 LATE_FACTOR = 3.0  # |u| over this × trigger fires even if the hold has not finished turning
+HOLD_MIN_FRACTION = 0.5  # a slipping hold is lowered, but not below this × hold_nm
+PULSE_MAX_FACTOR = 4.0  # a push that does not break away is raised, up to this × pulse_nm
+PUSH_STUCK_N = 10  # a push still stuck after this many cycles did not break away
+BRAKE_MIN_N = 5  # brakes at least this many cycles long measure the friction
+D_GAIN = 0.3  # the estimate D̂ moves this fraction of the way to each brake's measure
+D_RANGE = (0.5, 2.0)  # D̂ stays within this × breakaway_nm
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,30 +122,43 @@ class QuietRest:
     __slots__ = (
         "_a_brake",
         "_abort",
+        "_accel",
         "_band",
         "_brake",
         "_c",
+        "_d_max",
+        "_d_min",
         "_dt",
         "_enter_n",
+        "_excess",
         "_exit_band",
         "_hold",
+        "_hold0",
+        "_hold_min",
         "_k_obs",
         "_lam",
         "_lam_sq",
         "_late",
+        "_margin",
         "_pulse",
+        "_pulse_max",
         "_ramp",
         "_reset_u",
         "_reverse_u",
         "_stuck_v",
         "_trigger",
         "_u_arm",
+        "brake_n",
+        "brake_v0",
+        "breakaway_nm",
         "dpsi",
+        "hold_cap_nm",
         "hold_dir",
         "hold_nm",
         "mode",
         "primed",
         "psi",
+        "pulse_nm",
         "stuck_n",
         "target_u",
         "tau_nm",
@@ -141,11 +172,22 @@ class QuietRest:
         self._lam_sq = p.lambda_sq_per_s2
         self._lam = math.sqrt(p.lambda_sq_per_s2)
         self._c = p.c_ratio
-        # Brake deceleration: friction beyond the hold plus the brake step.
-        self._a_brake = p.accel_radps2_per_nm * max(p.breakaway_nm - p.hold_nm + p.brake_nm, 1e-3)
-        self._hold = p.hold_nm
-        self._pulse = p.pulse_nm
+        self._accel = p.accel_radps2_per_nm
         self._brake = p.brake_nm
+        self._margin = max(p.breakaway_nm - p.hold_nm, 0.0)
+        self._excess = max(p.pulse_nm - self._margin, 0.5 * p.pulse_nm)
+        self._hold0 = p.hold_nm
+        self._hold_min = HOLD_MIN_FRACTION * p.hold_nm
+        self._pulse_max = PULSE_MAX_FACTOR * p.pulse_nm
+        # What the law knows of the joint's friction (module docstring): kept over hand-backs.
+        self._d_min = D_RANGE[0] * p.breakaway_nm
+        self._d_max = D_RANGE[1] * p.breakaway_nm
+        self.breakaway_nm = p.breakaway_nm
+        self.brake_v0 = 0.0
+        self.brake_n = 0
+        self.hold_cap_nm = math.inf  # lowered by a hold that slips
+        self.pulse_nm = p.pulse_nm
+        self._set_brake()
         self._trigger = p.trigger_radps
         self._u_arm = ARM_FRACTION * p.trigger_radps
         self._late = LATE_FACTOR * p.trigger_radps
@@ -159,6 +201,13 @@ class QuietRest:
         self._stuck_v = p.stuck_speed_radps
         self._enter_n = max(1, round(p.enter_s * p.rate_hz))
         self.reset()
+
+    def _set_brake(self) -> None:
+        """The hold (``hold_nm``, lowered by slips); the brake's deceleration from D̂."""
+        self._hold = max(self._hold_min, min(self._hold0, self.hold_cap_nm))
+        self._pulse = self.pulse_nm
+        net_nm = max(self.breakaway_nm - self._hold + self._brake, 1e-3)
+        self._a_brake = self._accel * net_nm
 
     def reset(self) -> None:
         """Back to the continuous law; the observer restarts from the next sample."""
@@ -216,7 +265,7 @@ class QuietRest:
         elif mode == OFF and (
             at_rest
             and self.stuck_n >= self._enter_n
-            and abs(u) < self._trigger
+            and abs(u) < self._late
             and abs(pos_err_rad) < self._exit_band
             and abs(tau_law_nm) < self._hold + self._pulse
         ):
@@ -227,6 +276,11 @@ class QuietRest:
         if mode == HOLD:
             if not stuck and self.stuck_n == 0 and self.timer_n > 2:
                 mode = OFF  # the hold itself slides: it is above the real break-away
+                h = abs(self.hold_nm)
+                if h >= self._hold_min:  # near the hold: evidence that D_c < |h|
+                    self.breakaway_nm = min(self.breakaway_nm, h)
+                    self.hold_cap_nm = min(self.hold_cap_nm, h - self._margin)
+                    self._set_brake()
             else:
                 self.timer_n += 1
                 if abs(u) > self._u_arm:
@@ -262,11 +316,30 @@ class QuietRest:
                 theta_stop = theta + dtheta * abs(dtheta) / (2.0 * self._a_brake)
                 if s * (theta_stop - theta_goal) >= 0.0 and self.timer_n > 1:
                     mode = BRAKE
-                elif self.timer_n > 50 and stuck:
-                    mode = OFF  # no break-away: the hold + pulse is below the friction
+                    self.brake_v0 = abs(dtheta)
+                    self.brake_n = 0
+                elif self.timer_n > PUSH_STUCK_N and stuck:
+                    # No break-away: the hold + pulse is below the friction. Push harder
+                    # (D̂ is at least this); hand back once the pulse is at its limit.
+                    self.breakaway_nm = max(self.breakaway_nm, self._hold + self._pulse)
+                    if self._pulse >= self._pulse_max:
+                        mode = OFF
+                    else:
+                        self.pulse_nm = min(self._pulse_max, self._pulse + self._excess)
+                        self.timer_n = 1
+                    self._set_brake()
+            if mode == BRAKE:
+                self.brake_n += 1
             if mode == BRAKE and (s * dtheta <= 0.0 or stuck):
                 mode = HOLD
                 self.timer_n = 0
+                if self.brake_n >= BRAKE_MIN_N:
+                    # The slide's deceleration measures the friction: θ̈ = a (|τ_b| − D_c).
+                    decel = (self.brake_v0 - abs(dtheta)) / (self.brake_n * dt)
+                    d_meas = self._hold - self._brake + decel / self._accel
+                    d = self.breakaway_nm + D_GAIN * (d_meas - self.breakaway_nm)
+                    self.breakaway_nm = min(max(d, self._d_min), self._d_max)
+                    self._set_brake()
                 # Keep holding this way until the next fall shows its direction.
         if mode == OFF:
             self.timer_n = 0

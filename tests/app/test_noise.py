@@ -104,3 +104,18 @@ def test_off_its_exact_equilibrium_the_planar_plant_needs_the_quiet_law(
     assert r.end == "completed"
     assert max(r.noise_rms_a) <= MAX_NOISE_A, r
     assert r.station_max_m <= MAX_STATION_M and r.station_final_m <= MAX_STATION_M, r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("friction_scale", [0.9, 1.1])
+def test_mujoco_drive_friction_off_breakaway_nm_degrades_gracefully(
+    hw: HwConfig, tmp_path, friction_scale: float
+) -> None:
+    """docs/DESIGN.md §3.5: the plant's joint ±10 % off the law's ``breakaway_nm`` (settings
+    unchanged) — the law learns D̂ from its brakes and slips: no fault, station within 1 cm."""
+    pytest.importorskip("mujoco")
+    sim = dataclasses.replace(hw.sim, plant="mujoco", friction_scale=friction_scale)
+    r = balance_noise(dataclasses.replace(hw, sim=sim), PLANAR_SECONDS, tmp_path)
+    assert r.end == "completed", r
+    assert r.station_max_m <= 0.01 and r.station_final_m <= 0.01, r
+    assert max(r.noise_rms_a) <= 0.3, r  # 0.2 A is the nominal target; here: not a cycle (0.4+)

@@ -151,3 +151,50 @@ def test_plane_controller_with_quiet_keeps_the_torque_identity_and_moving_plans(
         on.update(1e-5, 0.0, 0.0, 0.0)
     assert on.quiet.mode == HOLD
     assert on.tau_nm == pytest.approx(on.tau_ff_nm + on.tau_fc_nm + on.tau_fb_nm, abs=1e-9)
+
+
+def _plant_friction(hw: HwConfig, scale: float) -> HwConfig:
+    """The plant's joint ``scale`` × D_c; the law's settings (``breakaway_nm``) unchanged."""
+    return dataclasses.replace(
+        hw, model=dataclasses.replace(hw.model, d_coulomb_nm=scale * hw.model.d_coulomb_nm)
+    )
+
+
+def _hand_backs(log: list) -> int:
+    return sum(1 for (a, *_), (b, *_) in itertools.pairwise(log) if b == OFF and a != OFF)
+
+
+@pytest.mark.parametrize("scale", [0.9, 1.1])
+def test_a_joint_weaker_or_stronger_than_breakaway_nm_is_learned_not_chattered(
+    hw: HwConfig, scale: float
+) -> None:
+    """±10 % friction: the brakes measure D_c, a slipping hold is lowered, no chatter."""
+    q, log, plant = run_quiet(_plant_friction(hw, scale), 5e-5, 30.0)
+    d_c = scale * hw.model.d_coulomb_nm
+    # D̂ has moved most of the way from breakaway_nm to D_c (the brake's measure ignores the
+    # viscous term and the body's pull: within a few %).
+    d0 = hw.control.quiet.breakaway_nm
+    assert abs(q.breakaway_nm - d_c) < 0.5 * abs(d0 - d_c)
+    assert abs(q.hold_nm) < d_c  # the hold ends below the real break-away
+    assert _hand_backs(log) <= 2, "chatters between take-over and hand-back"
+    assert abs(plant.phi) < 0.01
+    pos_m = [abs(x) * hw.model.r_ball_m for _, _, x, _ in log]
+    assert max(pos_m) <= 0.01
+
+
+def test_a_push_that_does_not_break_away_is_raised(hw: HwConfig) -> None:
+    """A pulse too weak for the joint: handed back once, then the next push breaks away."""
+    cfg = quiet_cfg(hw)
+    q_cfg = dataclasses.replace(cfg.control.quiet, pulse_nm=0.3)
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, quiet=q_cfg))
+    q = QuietRest(QuietParams.from_config(cfg))
+    plant = StickSlipPlane(_plant_friction(hw, 1.1), 5e-5)
+    modes = []
+    for _ in range(round(20.0 * hw.control.rate_hz)):
+        p = plant
+        tau = q.step(p.phi, p.dphi, p.theta, p.dtheta, p.theta + p.phi, True, 0.0)
+        modes.append(q.mode)
+        plant.step(tau)
+    assert q.pulse_nm > 0.3
+    assert BRAKE in modes, "no push ever broke away"
+    assert q.breakaway_nm >= hw.control.quiet.hold_nm + 0.3

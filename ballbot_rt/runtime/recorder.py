@@ -3,7 +3,7 @@
 :class:`McapRecorder` is a non-RT thread like :class:`~.telemetry.CanLogger`: every
 ``BATCH_S`` it reads the telemetry rows the loop has recorded since (the loop only
 publishes ``Telemetry.n``; rows below it are complete) and the CAN frames the CAN
-logger's thread handed over (``CanLogger(tap=…)``: one list append per frame), encodes
+logger's thread handed over (``CanLogger(tap=…)``: 16 bytes appended per frame), encodes
 them for many rows at once (:mod:`.pbfixed`), writes chunks of ``CHUNK_CYCLES`` cycles
 (:mod:`.mcapfile`) and hands the same messages to optional sinks (the live view,
 :mod:`ballbot_rt.app.live`). The loop never waits for it and allocates nothing for it.
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import operator
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,9 +40,8 @@ from ..protocol.codec import Codec
 from .mcapfile import Block, McapBlockWriter
 from .pbfixed import FieldDef, FixedLayout, file_descriptor_set, packed_doubles
 from .states import State
-from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, Telemetry
+from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, TAP_DTYPE, Telemetry
 
-_ID, _DATA = operator.attrgetter("arbitration_id"), operator.attrgetter("data")
 MCAP_NAME = "run.mcap"
 PROFILE = ""  # no ROS profile: protobuf channels with self-describing schemas
 LIBRARY = "ballbot_rt run.mcap/1"
@@ -162,7 +160,8 @@ class McapRecorder:
         self._plan = plan
         self._fault_text = fault_text
         self._sinks = list(sinks)
-        self.frames: list[Any] = []  # the CAN logger thread appends every frame (CanLogger tap)
+        # the CAN logger thread appends a TAP_RECORD per frame (CanLogger tap)
+        self.frames = bytearray()
         self.channels: list[ChannelInfo] = []
         self.messages = 0
         self.write_error: OSError | None = None
@@ -312,22 +311,16 @@ class McapRecorder:
 
     def _take_frames(self) -> None:
         """Move the frames the CAN logger handed over into arrays, each with its cycle."""
-        frames = self.frames
-        n = len(frames)
-        if n == 0:
+        tap = self.frames
+        size = TAP_DTYPE.itemsize
+        take = len(tap) // size * size  # whole records (each is appended in one step)
+        if take == 0:
             return
-        msgs = frames[:n]
-        del frames[:n]  # the logger thread may append meanwhile: only the first n go
-        ids = np.fromiter(map(_ID, msgs), np.int64, n)  # the only per-frame Python work
-        datas = list(map(_DATA, msgs))
-        dlc = np.fromiter(map(len, datas), np.int64, n)
-        buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
-        dlc = np.minimum(dlc, 8)
-        starts = np.concatenate(([0], np.cumsum(dlc)[:-1]))
-        col = np.arange(8)
-        padded = np.concatenate((buf, np.zeros(8, np.uint8)))  # a gather past the end reads 0
-        data = padded[starts[:, None] + col]  # each frame's 8 bytes from its start …
-        data *= col < dlc[:, None]  # … its own DLC of them, the rest 0
+        rec = np.frombuffer(tap[:take], dtype=TAP_DTYPE)  # a copy: the logger appends on
+        del tap[:take]  # … and only the first records go
+        ids = rec["id"].astype(np.int64)
+        dlc = np.minimum(rec["dlc"], 8).astype(np.int64)
+        data = rec["data"]  # zero-padded past the DLC by the logger
         is_sync = ids == self._sync_id
         cycle = np.maximum(self._syncs + np.cumsum(is_sync) - 1, 0)
         self._syncs += int(is_sync.sum())

@@ -22,6 +22,7 @@ import contextlib
 import io
 import json
 import math
+import struct
 import threading
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,15 @@ SCALAR_COLUMNS: dict[str, tuple[str, str]] = {
 #: starts; ``report`` refuses bigger files). Writing the run dir copies the buffers about
 #: three times, so a run at this bound peaks near 1 GiB.
 MAX_TELEMETRY_BYTES = 256 * 2**20
+
+# The CAN logger's tap (run.mcap's recorder, docs/DESIGN.md §6.7): one fixed 16-byte record
+# per frame appended to a bytearray — arbitration id, data length, 3 pad bytes, the data
+# zero-padded to 8. Bytes, not the python-can Message objects: a list of messages kept
+# alive until the recorder takes them made every garbage collection traverse them (≈ 40 ms
+# of a 1.2 s lockstep run, docs/DESIGN.md §6.7).
+TAP_RECORD = struct.Struct("<IB3x8s")
+TAP_DTYPE = np.dtype([("id", "<u4"), ("dlc", "u1"), ("pad", "V3"), ("data", "u1", (8,))])
+assert TAP_DTYPE.itemsize == TAP_RECORD.size
 
 
 def row_bytes() -> int:
@@ -191,7 +201,7 @@ class CanLogger:
     BATCH_S = 0.05
 
     def __init__(
-        self, bus: Any, path: Path, channel_name: str, *, tap: list[Any] | None = None
+        self, bus: Any, path: Path, channel_name: str, *, tap: bytearray | None = None
     ) -> None:
         import can
 
@@ -208,7 +218,9 @@ class CanLogger:
             raise
         self.frames = 0
         self.frames_lost = 0
-        # run.mcap's recorder (docs/DESIGN.md §6.7) takes the frames from here: one append
+        # run.mcap's recorder (docs/DESIGN.md §6.7) takes the frames from here: one
+        # TAP_RECORD appended per frame (a bytearray += is atomic under the GIL, so the
+        # recorder always sees whole records)
         self._tap = tap
         self._stop = threading.Event()
         self._error: BaseException | None = None  # reading the bus failed
@@ -225,9 +237,11 @@ class CanLogger:
         """Write (or, after a write error, count as lost) every frame queued on the handle."""
         recv = self._bus.recv
         tap = self._tap
+        pack = TAP_RECORD.pack
         while (msg := recv(0.0)) is not None:
             if tap is not None:
-                tap.append(msg)
+                data = msg.data
+                tap += pack(msg.arbitration_id, len(data), data)
             if self.write_error is not None:
                 self.frames_lost += 1
                 continue

@@ -141,14 +141,14 @@ class MessageCodec:
         a = np.asarray(frames, dtype=np.uint8)
         if a.ndim != 2 or a.shape[1] != self.dlc:
             raise ProtocolError(f"{self.name}: expected frames of shape (N, {self.dlc})")
-        table = np.array(_crc.TABLE, dtype=np.uint8)
+        table = _crc_table_array()
         reg = np.full(len(a), self.crc_start, dtype=np.uint8)
         for j in range(1, self.dlc):
             reg = table[reg ^ a[:, j]]
         crc_ok = (reg ^ np.uint8(_crc.XOROUT)) == a[:, 0]
-        word = np.zeros(len(a), dtype=np.uint64)
-        for j in range(self.dlc):
-            word |= a[:, j].astype(np.uint64) << np.uint64(8 * j)
+        padded = np.zeros((len(a), MAX_DLC), dtype=np.uint8)
+        padded[:, : self.dlc] = a
+        word = padded.view("<u8").reshape(len(a))  # the frame as one little-endian word
 
         def field(start: int, length: int, signed: bool) -> Any:
             raw = ((word >> np.uint64(start)) & np.uint64((1 << length) - 1)).astype(np.int64)
@@ -643,3 +643,15 @@ def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tup
     code = compile(source, f"<ballbot_rt codec {mc.name}>", "exec")
     exec(code, namespace)
     return namespace["encode"], namespace["decode"], source
+
+
+_CRC_TABLE_ARRAY: list[Any] = []
+
+
+def _crc_table_array() -> Any:
+    """:data:`crc.TABLE` as a uint8 numpy array (built once, for :meth:`MessageCodec.decode_array`)."""
+    if not _CRC_TABLE_ARRAY:
+        import numpy as np
+
+        _CRC_TABLE_ARRAY.append(np.array(_crc.TABLE, dtype=np.uint8))
+    return _CRC_TABLE_ARRAY[0]

@@ -4,9 +4,11 @@
     .venv/bin/python tools/bench_mcap.py [--repeat N] [--writers]
 
 Runs the lockstep 1m_diag in-process ``--repeat`` times with and without run.mcap
-(alternating, so a change of the machine's load hits both alike) and prints the wall
-time of the whole session (loop + write-up: what a user waits for) — min and median
-of each, and the overhead. ``--writers`` also times the candidate MCAP writers per
+(interleaved in pairs, A B / B A, so a change of the machine's load hits both alike) and
+prints the load average, the wall time of the whole session (loop + write-up: what a user
+waits for) and its process CPU time — min and median of each, and the overhead of
+run.mcap: of the mins, of the medians, and the median of the pairs' ratios (each run
+against its neighbour, the figure least moved by other processes' load). ``--writers`` also times the candidate MCAP writers per
 message (foxglove-sdk ``Channel.log``, the ``mcap`` package's ``Writer.add_message``,
 this project's block writer) on 150 000 messages of 120 bytes.
 """
@@ -14,6 +16,7 @@ this project's block writer) on 150 000 messages of 120 bytes.
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import sys
@@ -118,25 +121,35 @@ def main() -> int:
     if args.writers:
         writers()
     times: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
         one_run(True, Path(d) / "warm-up")
+        one_run(False, Path(d) / "warm-up")
         for i in range(args.repeat):
             for mcap in (False, True) if i % 2 == 0 else (True, False):
                 times[mcap].append(one_run(mcap, Path(d) / f"{i}-{mcap}"))
+    load1 = os.getloadavg()
+    print(
+        f"load average (1, 5, 15 min) before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
+        f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; {os.cpu_count()} CPUs"
+    )
     for mcap in (False, True):
         wall = [w for w, _ in times[mcap]]
         cpu = [c for _, c in times[mcap]]
         print(
             f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: wall min "
             f"{min(wall):.3f} s, median {statistics.median(wall):.3f} s; process CPU min "
-            f"{min(cpu):.3f} s  ({args.repeat} runs)"
+            f"{min(cpu):.3f} s, median {statistics.median(cpu):.3f} s  ({args.repeat} runs)"
         )
     for k, what in ((0, "wall"), (1, "process CPU")):
         on = [x[k] for x in times[True]]
         off = [x[k] for x in times[False]]
+        # each run with run.mcap against its neighbour without (same pair: same load)
+        paired = statistics.median(a / b for a, b in zip(on, off, strict=True))
         print(
             f"overhead ({what}): {100 * (min(on) / min(off) - 1):+.1f} % (min), "
-            f"{100 * (statistics.median(on) / statistics.median(off) - 1):+.1f} % (median)"
+            f"{100 * (statistics.median(on) / statistics.median(off) - 1):+.1f} % (median), "
+            f"{100 * (paired - 1):+.1f} % (median of the pairs)"
         )
     return 0
 

@@ -84,6 +84,44 @@ def _message_dtype(size: int) -> np.dtype:
     return dt
 
 
+def _message_indexes(blocks: list[Block], start: int) -> tuple[bytes, dict[int, int]]:
+    """The chunk's MessageIndex records (ascending channel id) and where each one starts.
+
+    ``blocks`` in chunk order (sorted by channel, then size); a channel's entries are
+    (log time, offset in the chunk) sorted by time — stable, so ties keep chunk order. All
+    channels' entries are built at once; only a channel with blocks of several sizes (its
+    times interleaved, e.g. ``/can/raw`` by DLC) is sorted.
+    """
+    lens = np.array([len(b) for b in blocks], dtype=np.int64)
+    steps = np.array([_MSG_HEADER + b.data.shape[1] for b in blocks], dtype=np.int64)
+    first = np.concatenate(([0], np.cumsum(lens * steps)[:-1]))  # each block's chunk offset
+    row = np.arange(int(lens.sum()), dtype=np.int64) - np.repeat(np.cumsum(lens) - lens, lens)
+    pairs = np.empty((len(row), 2), dtype="<u8")
+    pairs[:, 0] = np.concatenate([b.log_time_ns for b in blocks])
+    pairs[:, 1] = np.repeat(first, lens) + row * np.repeat(steps, lens)
+    out: list[bytes] = []
+    where: dict[int, int] = {}
+    pos = start
+    lo = 0
+    i = 0
+    while i < len(blocks):
+        ch = blocks[i].channel_id
+        j = i
+        while j < len(blocks) and blocks[j].channel_id == ch:
+            j += 1
+        hi = lo + int(lens[i:j].sum())
+        seg = pairs[lo:hi]
+        if j - i > 1 and (np.diff(seg[:, 0].view(np.int64)) < 0).any():
+            seg = seg[np.argsort(seg[:, 0], kind="stable")]
+        body = seg.tobytes()
+        rec = struct.pack("<BQHI", int(Opcode.MESSAGE_INDEX), 2 + 4 + len(body), ch, len(body))
+        where[ch] = pos
+        pos += len(rec) + len(body)
+        out += (rec, body)
+        lo, i = hi, j
+    return b"".join(out), where
+
+
 class McapBlockWriter:
     """Writes an MCAP file from :class:`Block` chunks (schemas and channels first)."""
 
@@ -94,7 +132,10 @@ class McapBlockWriter:
         if compression == "lz4":
             import lz4.frame
 
-            self._compress = functools.partial(lz4.frame.compress, content_checksum=True)
+            # no lz4 content checksum: it cost a quarter of the compression time (xxhash32 over
+            # every byte, ≈ 4.6 ms of a lockstep 1m_diag run, docs/DESIGN.md §6.7); the
+            # chunk's own CRC is "not computed" (0) as before, the summary has its CRC
+            self._compress = functools.partial(lz4.frame.compress, content_checksum=False)
         elif compression == "zstd":
             import zstandard
 
@@ -155,8 +196,6 @@ class McapBlockWriter:
         total = sum(len(b) * (_MSG_HEADER + b.data.shape[1]) for b in blocks)
         buf = np.empty(total, dtype=np.uint8)  # the chunk's records, written in place
         offset = 0
-        index_times: dict[int, list[np.ndarray]] = {}
-        index_offsets: dict[int, list[np.ndarray]] = {}
         for b in blocks:
             n, size = b.data.shape
             step = _MSG_HEADER + size
@@ -167,10 +206,6 @@ class McapBlockWriter:
             rec["sequence"] = b.sequence
             rec["times"] = b.log_time_ns[:, None]  # publish time = log time
             rec["data"] = b.data
-            index_times.setdefault(b.channel_id, []).append(b.log_time_ns)
-            index_offsets.setdefault(b.channel_id, []).append(
-                np.arange(offset, offset + n * step, step, dtype=np.int64)
-            )
             offset += n * step
             self._counts[b.channel_id] += n
             self._messages += n
@@ -187,7 +222,7 @@ class McapBlockWriter:
             t_min,
             t_max,
             len(records),
-            0,  # uncompressed_crc 0 = "not computed" (MCAP spec); lz4 frames carry a checksum
+            0,  # uncompressed_crc 0 = "not computed" (MCAP spec)
             len(comp),
             comp,
             len(compressed),
@@ -196,28 +231,7 @@ class McapBlockWriter:
         self._write(struct.pack("<BQ", int(Opcode.CHUNK), len(head) + len(compressed)) + head)
         self._write(compressed)
         chunk_length = self._pos - chunk_start
-        index_start = self._pos
-        index_offsets_map: dict[int, int] = {}
-        idx_parts: list[bytes] = []
-        pos = index_start
-        for ch in sorted(index_times):
-            times = np.concatenate(index_times[ch])
-            offs = np.concatenate(index_offsets[ch])
-            pairs = np.empty((len(times), 2), dtype="<u8")
-            if len(times) > 1 and (np.diff(times) < 0).any():
-                order = np.argsort(times, kind="stable")
-                times, offs = times[order], offs[order]
-            pairs[:, 0] = times
-            pairs[:, 1] = offs
-            body = pairs.tobytes()
-            rec = (
-                struct.pack("<BQHI", int(Opcode.MESSAGE_INDEX), 2 + 4 + len(body), ch, len(body))
-                + body
-            )
-            index_offsets_map[ch] = pos
-            pos += len(rec)
-            idx_parts.append(rec)
-        index_bytes = b"".join(idx_parts)
+        index_bytes, index_offsets_map = _message_indexes(blocks, self._pos)
         self._write(index_bytes)
         self._chunk_indexes.append(
             ChunkIndex(

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -271,6 +272,7 @@ class McapRecorder:
         try:
             while not self._stop.wait(self.LIVE_BATCH_S if self._sinks else self.BATCH_S):
                 self._step(final=False)
+                self._sync()
         except BaseException as exc:  # reported by stop(); the loop never depends on it
             self._error = exc
 
@@ -360,6 +362,21 @@ class McapRecorder:
             self._write_chunk(head)
             self._pending = [b for b in tail if len(b)]
             self._next_chunk += self.CHUNK_CYCLES
+
+    def _sync(self) -> None:
+        """Flush what is written to the disk now, on this thread (no GIL while it waits).
+
+        ``stop()`` — on the session's critical path — then fsyncs only the last batch and
+        the summary section (docs/DESIGN.md §6.7).
+        """
+        if self._writer is None or self.write_error is not None:
+            return
+        try:
+            self._fh.flush()
+            getattr(os, "fdatasync", os.fsync)(self._fh.fileno())  # (macOS has only fsync)
+        except OSError as exc:  # a full disk: as in _write_chunk
+            self.write_error = exc
+            self._discard()
 
     def _write_chunk(self, blocks: list[Block]) -> None:
         if self._writer is None or self.write_error is not None:

@@ -460,6 +460,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 r_ball_m=cfg.model.r_ball_m,
                 plan=spec.plan,
                 fault_text=lambda: str(loop_ref[0].sm.fault_reason) if loop_ref else "",
+                # lockstep: encoded and written by a child process, off this process's GIL
+                # (docs/DESIGN.md §6.7); in real time (and for the live view) on a thread
+                process=spec.lockstep and live is None,
             )
             if live is not None:
                 live.set_channels(recorder.channels)

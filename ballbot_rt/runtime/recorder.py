@@ -26,8 +26,12 @@ message, decoded with :meth:`~ballbot_rt.protocol.codec.MessageCodec.decode_arra
 from __future__ import annotations
 
 import contextlib
+import gc
+import logging
 import math
 import os
+import signal
+import struct
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -43,12 +47,18 @@ from .pbfixed import FieldDef, FixedLayout, file_descriptor_set, packed_doubles
 from .states import State
 from .telemetry import PLANE_COLUMNS, SCALAR_COLUMNS, TAP_DTYPE, Telemetry
 
+log = logging.getLogger(__name__)
 MCAP_NAME = "run.mcap"
 PROFILE = ""  # no ROS profile: protobuf channels with self-describing schemas
 LIBRARY = "ballbot_rt run.mcap/1"
 TIMING_COLUMNS = ("lateness_ns", "collect_ns", "compute_ns", "skipped_periods")
 FRAME_WORLD, FRAME_BASE = "world", "base_link"
 PLAN_PATH_POSES_MAX = 1000  # /plan/path: at most this many poses (the plan decimated)
+# to the writer process: first row, end row, frame bytes, fault-text bytes, last batch; then
+# each telemetry column's rows (Telemetry.views order), the tapped frames, the fault text
+_BATCH_HEAD = struct.Struct("<QQQQ?")
+# from it: failed, errno, text, messages
+_STATUS = struct.Struct("<?i200sQ")
 
 
 @dataclass(frozen=True)
@@ -135,6 +145,10 @@ class McapRecorder:
     """``run.mcap`` from the telemetry rows and the CAN frames, on its own thread."""
 
     BATCH_S = 0.5  # without a live view: fewer, larger batches cost the GIL less
+    PROCESS_BATCH_S = 0.1  # to the writer process: a send costs the loop's process ~0.1 ms
+    PROCESS_STEP_CYCLES = 1000  # the writer process encodes once this many rows are new
+    PROCESS_TIMEOUT_S = 60.0  # stop(): the writer process's last batch and the summary
+    USE_PROCESS = True  # process=True writes in a child process (False: tests compare)
     LIVE_BATCH_S = 0.1  # with one: 10 updates a second for the viewer
     CHUNK_CYCLES = 500  # one chunk per 500 cycles (1 s at 500 Hz)
     COMPRESSION = "lz4"
@@ -150,6 +164,7 @@ class McapRecorder:
         plan: Any = None,
         fault_text: Callable[[], str] = lambda: "",
         sinks: Sequence[Callable[[list[Block]], None]] = (),
+        process: bool = False,
     ) -> None:
         from foxglove.messages import FrameTransform, Log, PosesInFrame
 
@@ -239,7 +254,21 @@ class McapRecorder:
         self._f_cycle = np.zeros(0, np.int64)
         self._emit(self._plan_blocks())
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="ballbot-mcap", daemon=True)
+        self._child: tuple[int, Any] | None = None  # (pid, connection) of the writer process
+        self._sent = 0  # rows handed to the writer process
+        if (
+            process
+            and self.USE_PROCESS
+            and hasattr(os, "fork")
+            and not self._sinks
+            and self._writer is not None
+        ):
+            self._fork()
+        self._thread = threading.Thread(
+            target=self._forward if self._child is not None else self._run,
+            name="ballbot-mcap",
+            daemon=True,
+        )
         self._thread.start()
 
     # --- set-up -------------------------------------------------------------------------
@@ -262,8 +291,15 @@ class McapRecorder:
         """OS thread id of the recorder thread."""
         return self._thread.native_id
 
+    @property
+    def writer_pid(self) -> int | None:
+        """Process id of the writer process (None: the file is written on the thread)."""
+        return self._child[0] if self._child is not None else None
+
     def add_sink(self, sink: Callable[[list[Block]], None]) -> None:
         """Also hand every new block to ``sink`` (the live view); never blocks the recorder."""
+        if self._child is not None:
+            raise RuntimeError("a recorder writing in a child process has no sinks")
         self._sinks.append(sink)
 
     # --- the thread -----------------------------------------------------------------------
@@ -282,24 +318,160 @@ class McapRecorder:
         Raises (after removing the temp file) if the file could not be written completely.
         """
         self._stop.set()
+        if self._child is not None:
+            self._stop_child()
+            return
         self._thread.join(timeout=10.0)
         try:
             if self._error is not None:
                 raise self._error
-            self._step(final=True)
-            if self.write_error is not None:
-                raise self.write_error
-            if self._writer is not None:
-                self._write_chunk(self._pending)
-                self._pending = []
-                self._writer.finish()
-                self._fh.close()
-                assert self._staged is not None
-                self._staged.commit()
-                self._writer = None
+            self._finish()
         except BaseException:
             self._discard()
             raise
+
+    def _finish(self) -> None:
+        """The last batch, the chunks still pending, the summary section; commit the file."""
+        self._step(final=True)
+        if self.write_error is not None:
+            raise self.write_error
+        if self._writer is not None:
+            self._write_chunk(self._pending)
+            self._pending = []
+            if self.write_error is not None:
+                raise self.write_error
+            self._writer.finish()
+            self._fh.close()
+            assert self._staged is not None
+            self._staged.commit()
+            self._writer = None
+
+    # --- the writer process (lockstep: docs/DESIGN.md §6.7) -----------------------------------
+
+    def _fork(self) -> None:
+        """Hand the file to a child process; this thread then only forwards rows and frames.
+
+        Forked once everything is set up (schemas, channels, layouts, the plan's message:
+        the child has them already, nothing is pickled); the file's first records are
+        flushed first so that only the child writes to it from here on.
+        """
+        import multiprocessing.connection
+
+        try:
+            self._fh.flush()
+            ours, theirs = multiprocessing.connection.Pipe(duplex=True)
+        except OSError as exc:  # a full disk (the flush): stop() reports it
+            self.write_error = exc
+            self._discard()
+            return
+        try:
+            pid = os.fork()
+        except OSError as exc:  # no process to be had: the thread writes the file
+            log.warning("%s: no writer process (%s), writing on a thread", MCAP_NAME, exc)
+            ours.close()
+            theirs.close()
+            return
+        if pid == 0:  # the child: never returns into the parent's code
+            code = 1
+            try:
+                ours.close()
+                self._serve(theirs)
+                code = 0
+            finally:
+                os._exit(code)
+        theirs.close()
+        self._fh.close()  # the child's copy of the descriptor writes on
+        self._fh = None
+        self._writer = None
+        self._pending = []
+        self._child = (pid, ours)
+
+    def _send(self, *, final: bool) -> None:
+        """The rows recorded and the frames tapped since the last call, as one message."""
+        _, conn = self._child  # type: ignore[misc]
+        a, b = self._sent, self._tel.n
+        tap = self.frames
+        take = len(tap) // TAP_DTYPE.itemsize * TAP_DTYPE.itemsize
+        frames = tap[:take]
+        del tap[:take]
+        fault = self._fault_text().encode()
+        views = self._tel.views.values()
+        head = _BATCH_HEAD.pack(a, b, len(frames), len(fault), final)
+        conn.send_bytes(b"".join([head, *(v[a:b] for v in views), frames, fault]))
+        self._sent = b
+
+    def _forward(self) -> None:
+        try:
+            while not self._stop.wait(self.PROCESS_BATCH_S):
+                self._send(final=False)
+        except BaseException as exc:  # reported by stop(); the loop never depends on it
+            self._error = exc
+
+    def _stop_child(self) -> None:
+        pid, conn = self._child  # type: ignore[misc]
+        try:
+            self._thread.join(timeout=self.PROCESS_TIMEOUT_S)
+            if self._thread.is_alive():
+                raise OSError(f"{MCAP_NAME} writer process does not read")
+            if self._error is not None:
+                raise self._error
+            self._send(final=True)
+            if not conn.poll(self.PROCESS_TIMEOUT_S):
+                raise OSError(f"{MCAP_NAME} writer process did not finish")
+            status, err, text, messages = _STATUS.unpack(conn.recv_bytes())
+            if status:
+                raise OSError(err or None, text.rstrip(b"\0").decode(errors="replace"))
+            self.messages = messages
+        except BaseException:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            self._discard()
+            raise
+        finally:
+            conn.close()
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
+            self._child = None
+
+    def _serve(self, conn: Any) -> None:
+        """The child: take the batches, write the file, report (never raises)."""
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the parent stops the run …
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # … and then sends the last batch
+        gc.disable()  # the forked heap is the parent's: no collection walks (copies) it
+        fault = [""]
+        self._fault_text = lambda: fault[0]
+        tel = self._tel
+        cols = [np.asarray(v) for v in tel.views.values()]
+        status = (0, 0, b"", 0)
+        try:
+            while True:
+                try:
+                    buf = conn.recv_bytes()
+                except EOFError:  # the parent is gone: no half-written file is left
+                    self._discard()
+                    return
+                a, b, nf, nt, final = _BATCH_HEAD.unpack_from(buf)
+                off = _BATCH_HEAD.size
+                for col in cols if b > a else ():
+                    col[a:b] = np.frombuffer(buf, col.dtype, b - a, off)
+                    off += (b - a) * col.itemsize
+                tel.n = b
+                self.frames += buf[off : off + nf]
+                fault[0] = buf[off + nf : off + nf + nt].decode()
+                if final:
+                    break
+                if b - self._done >= self.PROCESS_STEP_CYCLES:  # few, large batches: less
+                    self._step(final=False)  # CPU; the last one (stop() waits) stays small
+                    self._sync()
+            self._finish()
+            status = (0, 0, b"", self.messages)
+        except OSError as exc:
+            self._discard()
+            status = (1, exc.errno or 0, str(exc.strerror or exc).encode()[:200], 0)
+        except BaseException as exc:
+            self._discard()
+            status = (1, 0, f"{type(exc).__name__}: {exc}".encode()[:200], 0)
+        conn.send_bytes(_STATUS.pack(*status))
 
     def _discard(self) -> None:
         self._writer = None

@@ -6,7 +6,7 @@
 Runs the lockstep 1m_diag in-process ``--repeat`` times with and without run.mcap
 (interleaved in pairs, A B / B A, so a change of the machine's load hits both alike) and
 prints the load average, the wall time of the whole session (loop + write-up: what a user
-waits for) and its process CPU time — min and median of each, and the overhead of
+waits for) and its CPU time (the process's and its writer process's) — min and median of each, and the overhead of
 run.mcap: of the mins, of the medians, and the median of the pairs' ratios (each run
 against its neighbour, the figure least moved by other processes' load). ``--writers`` also times the candidate MCAP writers per
 message (foxglove-sdk ``Channel.log``, the ``mcap`` package's ``Writer.add_message``,
@@ -29,7 +29,10 @@ sys.path.insert(0, str(REPO))
 
 
 def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
-    """(wall, process CPU) seconds of one lockstep 1m_diag session (run_session start to end)."""
+    """(wall, CPU) seconds of one lockstep 1m_diag session (run_session start to end).
+
+    CPU: this process's and its children's — the writer process's included.
+    """
     from ballbot_rt.app.robot import load_robot_config
     from ballbot_rt.app.session import SessionOptions, run_session
     from ballbot_rt.planner.planfile import load_plan
@@ -45,13 +48,17 @@ def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
         install_signal_handlers=False,
         mcap=mcap,
     )
-    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    def cpu_s() -> float:  # this process and its reaped children (run.mcap's writer process)
+        r = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+        return sum(x.ru_utime + x.ru_stime for x in r)
+
+    c0 = cpu_s()
     t0 = time.perf_counter()
     res = run_session(opts)
     wall = time.perf_counter() - t0
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    c1 = cpu_s()
     assert res.exit_code == 0
-    return wall, (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    return wall, c1 - c0
 
 
 def writers(n: int = 150_000) -> None:
@@ -138,10 +145,10 @@ def main() -> int:
         cpu = [c for _, c in times[mcap]]
         print(
             f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: wall min "
-            f"{min(wall):.3f} s, median {statistics.median(wall):.3f} s; process CPU min "
+            f"{min(wall):.3f} s, median {statistics.median(wall):.3f} s; CPU min "
             f"{min(cpu):.3f} s, median {statistics.median(cpu):.3f} s  ({args.repeat} runs)"
         )
-    for k, what in ((0, "wall"), (1, "process CPU")):
+    for k, what in ((0, "wall"), (1, "CPU")):
         on = [x[k] for x in times[True]]
         off = [x[k] for x in times[False]]
         # each run with run.mcap against its neighbour without (same pair: same load)

@@ -364,9 +364,15 @@ class McapRecorder:
             self.write_error = exc
             self._discard()
             return
+        # Ctrl-C reaches the whole process group: the child ignores SIGINT and SIGTERM (the
+        # parent stops the run and then sends the last batch); blocked across the fork so
+        # that none arrives before the child has said so
+        stop_signals = {signal.SIGINT, signal.SIGTERM}
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
         try:
             pid = os.fork()
         except OSError as exc:  # no process to be had: the thread writes the file
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             log.warning("%s: no writer process (%s), writing on a thread", MCAP_NAME, exc)
             ours.close()
             theirs.close()
@@ -374,11 +380,15 @@ class McapRecorder:
         if pid == 0:  # the child: never returns into the parent's code
             code = 1
             try:
+                for sig in stop_signals:
+                    signal.signal(sig, signal.SIG_IGN)
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask - stop_signals)
                 ours.close()
                 self._serve(theirs)
                 code = 0
             finally:
                 os._exit(code)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         theirs.close()
         self._fh.close()  # the child's copy of the descriptor writes on
         self._fh = None
@@ -435,8 +445,6 @@ class McapRecorder:
 
     def _serve(self, conn: Any) -> None:
         """The child: take the batches, write the file, report (never raises)."""
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the parent stops the run …
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # … and then sends the last batch
         gc.disable()  # the forked heap is the parent's: no collection walks (copies) it
         fault = [""]
         self._fault_text = lambda: fault[0]

@@ -9,6 +9,8 @@ from __future__ import annotations
 import collections
 import errno
 import math
+import os
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +21,9 @@ from mcap.reader import make_reader
 from ballbot_rt.config import HwConfig
 from ballbot_rt.planner.planfile import Plan
 from ballbot_rt.protocol.codec import Codec
-from ballbot_rt.runtime.recorder import MCAP_NAME, tilt_quaternion
+from ballbot_rt.runtime.recorder import MCAP_NAME, McapRecorder, tilt_quaternion
 from ballbot_rt.runtime.states import State
-from ballbot_rt.runtime.telemetry import load_telemetry
+from ballbot_rt.runtime.telemetry import Telemetry, load_telemetry
 
 from .conftest import session
 from .protowire import decode_flat, descriptor, fields
@@ -259,3 +261,87 @@ def test_a_fault_run_logs_the_fault_and_the_estop(
     n = res.summary["cycles"]
     assert len(msgs["/robot/state"]) == n
     assert len(msgs["/can/ESTOP"]) == 2
+
+
+# --- the writer process (lockstep) -----------------------------------------------------------
+
+
+def _spy_writer_pids(monkeypatch: pytest.MonkeyPatch) -> list[int | None]:
+    """The writer process ids of the recorders made from now on (None: written on a thread)."""
+    pids: list[int | None] = []
+    init = McapRecorder.__init__
+
+    def spy(self: McapRecorder, *a: Any, **k: Any) -> None:
+        init(self, *a, **k)
+        pids.append(self.writer_pid)
+
+    monkeypatch.setattr(McapRecorder, "__init__", spy)
+    return pids
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited and has been reaped (no zombie, no orphan)."""
+    try:
+        os.waitpid(pid, os.WNOHANG)
+    except ChildProcessError:
+        return True
+    return False
+
+
+def test_the_writer_process_and_the_thread_write_the_same_file(
+    hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pids = _spy_writer_pids(monkeypatch)
+    a = session(hw, tmp_path / "a", balance_duration_s=1.5)
+    monkeypatch.setattr(McapRecorder, "USE_PROCESS", False)
+    b = session(hw, tmp_path / "b", balance_duration_s=1.5)
+    assert pids[0] is not None and pids[1] is None
+    assert _gone(pids[0])
+    assert (a.run_dir / MCAP_NAME).read_bytes() == (b.run_dir / MCAP_NAME).read_bytes()
+    assert not list((tmp_path / "a").rglob("*.tmp-*"))
+
+
+def test_a_real_time_run_writes_on_a_thread(
+    hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pids = _spy_writer_pids(monkeypatch)
+    res = session(hw, tmp_path, balance_duration_s=0.3, lockstep=False)
+    assert pids == [None]
+    _chans, msgs = _read(res.run_dir / MCAP_NAME)
+    assert len(msgs["/robot/state"]) == res.summary["cycles"]
+
+
+def _recorder(hw: HwConfig, path: Path, rows: int) -> McapRecorder:
+    """A recorder in a writer process over ``rows`` recorded rows (no loop, no bus)."""
+    tel = Telemetry(rows + 10)
+    np.asarray(tel.views["t"])[:rows] = np.arange(rows) / hw.control.rate_hz
+    tel.n = rows
+    rec = McapRecorder(
+        path, tel, Codec.from_config(hw), rate_hz=hw.control.rate_hz, r_ball_m=0.1, process=True
+    )
+    assert rec.writer_pid is not None
+    return rec
+
+
+def test_ctrl_c_does_not_stop_the_writer_process(hw: HwConfig, tmp_path: Path) -> None:
+    rec = _recorder(hw, tmp_path / MCAP_NAME, 700)
+    pid = rec.writer_pid
+    assert pid is not None
+    os.kill(pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
+    os.kill(pid, signal.SIGTERM)
+    rec.stop()  # the parent stops the run and sends the last batch
+    assert _gone(pid)
+    _chans, msgs = _read(tmp_path / MCAP_NAME)
+    assert len(msgs["/robot/state"]) == 700
+    assert [m.log_time for m in msgs["/robot/state"]][:2] == [0, 2_000_000]
+
+
+def test_a_vanished_parent_leaves_no_file_and_no_process(hw: HwConfig, tmp_path: Path) -> None:
+    rec = _recorder(hw, tmp_path / MCAP_NAME, 100)
+    pid = rec.writer_pid
+    assert pid is not None
+    rec._stop.set()  # the parent dies: its end of the connection closes without a last batch
+    rec._thread.join()
+    rec._child[1].close()  # type: ignore[index]
+    assert os.waitpid(pid, 0)[0] == pid
+    assert list(tmp_path.iterdir()) == []

@@ -48,6 +48,7 @@ def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
         install_signal_handlers=False,
         mcap=mcap,
     )
+
     def cpu_s() -> float:  # this process and its reaped children (run.mcap's writer process)
         r = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
         return sum(x.ru_utime + x.ru_stime for x in r)

@@ -5,12 +5,13 @@
 
 Runs the lockstep 1m_diag in-process ``--repeat`` times with and without run.mcap
 (interleaved in pairs, A B / B A, so a change of the machine's load hits both alike) and
-prints the load average, the wall time of the whole session (loop + write-up: what a user
-waits for) and its CPU time (the process's and its writer process's) — min and median of each, and the overhead of
-run.mcap: of the mins, of the medians, and the median of the pairs' ratios (each run
-against its neighbour, the figure least moved by other processes' load). ``--writers`` also times the candidate MCAP writers per
-message (foxglove-sdk ``Channel.log``, the ``mcap`` package's ``Writer.add_message``,
-this project's block writer) on 150 000 messages of 120 bytes.
+prints the load average; the wall time of the whole session (loop + write-up: what a user
+waits for), its CPU time and its writer process's — min and median of each; and the
+overhead of run.mcap: of the mins, of the medians, and the median of the pairs' ratios
+(each run against its neighbour, the figure least moved by other processes' load).
+``--writers`` also times the candidate MCAP writers per message (foxglove-sdk
+``Channel.log``, the ``mcap`` package's ``Writer.add_message``, this project's block
+writer) on 150 000 messages of 120 bytes.
 """
 
 from __future__ import annotations
@@ -28,10 +29,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
-def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
-    """(wall, CPU) seconds of one lockstep 1m_diag session (run_session start to end).
+def one_run(mcap: bool, log_dir: Path) -> tuple[float, float, float]:
+    """(wall, CPU, writer CPU) seconds of one lockstep 1m_diag session (run_session start to end).
 
-    CPU: this process's and its children's — the writer process's included.
+    CPU: this process's (every thread); writer CPU: its reaped children's — run.mcap's
+    writer process (docs/DESIGN.md §6.7), on the other core when one is free.
     """
     from ballbot_rt.app.robot import load_robot_config
     from ballbot_rt.app.session import SessionOptions, run_session
@@ -49,9 +51,9 @@ def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
         mcap=mcap,
     )
 
-    def cpu_s() -> float:  # this process and its reaped children (run.mcap's writer process)
+    def cpu_s() -> tuple[float, float]:  # this process, its reaped children
         r = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-        return sum(x.ru_utime + x.ru_stime for x in r)
+        return r[0].ru_utime + r[0].ru_stime, r[1].ru_utime + r[1].ru_stime
 
     c0 = cpu_s()
     t0 = time.perf_counter()
@@ -59,7 +61,7 @@ def one_run(mcap: bool, log_dir: Path) -> tuple[float, float]:
     wall = time.perf_counter() - t0
     c1 = cpu_s()
     assert res.exit_code == 0
-    return wall, c1 - c0
+    return wall, c1[0] - c0[0], c1[1] - c0[1]
 
 
 def writers(n: int = 150_000) -> None:
@@ -128,7 +130,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.writers:
         writers()
-    times: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    times: dict[bool, list[tuple[float, float, float]]] = {False: [], True: []}
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
         one_run(True, Path(d) / "warm-up")
@@ -142,14 +144,14 @@ def main() -> int:
         f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; {os.cpu_count()} CPUs"
     )
     for mcap in (False, True):
-        wall = [w for w, _ in times[mcap]]
-        cpu = [c for _, c in times[mcap]]
+        wall, cpu, child = ([x[k] for x in times[mcap]] for k in range(3))
         print(
             f"lockstep 1m_diag {'with   ' if mcap else 'without'} run.mcap: wall min "
             f"{min(wall):.3f} s, median {statistics.median(wall):.3f} s; CPU min "
-            f"{min(cpu):.3f} s, median {statistics.median(cpu):.3f} s  ({args.repeat} runs)"
+            f"{min(cpu):.3f} s, median {statistics.median(cpu):.3f} s; writer process CPU "
+            f"median {statistics.median(child):.3f} s  ({args.repeat} runs)"
         )
-    for k, what in ((0, "wall"), (1, "CPU")):
+    for k, what in ((0, "wall"), (1, "CPU of the run's process")):
         on = [x[k] for x in times[True]]
         off = [x[k] for x in times[False]]
         # each run with run.mcap against its neighbour without (same pair: same load)

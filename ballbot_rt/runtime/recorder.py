@@ -7,6 +7,9 @@ logger's thread handed over (``CanLogger(tap=…)``: 16 bytes appended per frame
 them for many rows at once (:mod:`.pbfixed`), writes chunks of ``CHUNK_CYCLES`` cycles
 (:mod:`.mcapfile`) and hands the same messages to optional sinks (the live view,
 :mod:`ballbot_rt.app.live`). The loop never waits for it and allocates nothing for it.
+With ``process=True`` (lockstep, no sinks) the encoding and writing happen in a forked
+child process instead and the thread only forwards the new rows and frames to it, so the
+work runs on the other core without this process's GIL (docs/DESIGN.md §6.7).
 
 Times: every message's log and publish time is the loop's time of the cycle it belongs
 to (``telemetry.t`` in ns: simulated time in lockstep, so two lockstep runs give the same
@@ -142,7 +145,7 @@ def _can_raw_layout(dlc: int) -> FixedLayout:
 
 
 class McapRecorder:
-    """``run.mcap`` from the telemetry rows and the CAN frames, on its own thread."""
+    """``run.mcap`` from the telemetry rows and the CAN frames, on a thread or in a child process."""
 
     BATCH_S = 0.5  # without a live view: fewer, larger batches cost the GIL less
     PROCESS_BATCH_S = 0.1  # to the writer process: a send costs the loop's process ~0.1 ms

@@ -314,6 +314,12 @@ class McapRecorder:
                 self._sync()
         except BaseException as exc:  # reported by stop(); the loop never depends on it
             self._error = exc
+            self._drain()
+
+    def _drain(self) -> None:
+        """After an error: keep emptying the tap until stop() (it must not grow all run)."""
+        while not self._stop.wait(self.BATCH_S):
+            del self.frames[:]
 
     def stop(self) -> None:
         """Stop the thread, record what is left, finish and move ``run.mcap`` into place.
@@ -419,6 +425,7 @@ class McapRecorder:
                 self._send(final=False)
         except BaseException as exc:  # reported by stop(); the loop never depends on it
             self._error = exc
+            self._drain()
 
     def _stop_child(self) -> None:
         pid, conn = self._child  # type: ignore[misc]
@@ -428,10 +435,13 @@ class McapRecorder:
                 raise OSError(f"{MCAP_NAME} writer process does not read")
             if self._error is not None:
                 raise self._error
-            self._send(final=True)
-            if not conn.poll(self.PROCESS_TIMEOUT_S):
-                raise OSError(f"{MCAP_NAME} writer process did not finish")
-            status, err, text, messages = _STATUS.unpack(conn.recv_bytes())
+            try:
+                self._send(final=True)
+                if not conn.poll(self.PROCESS_TIMEOUT_S):
+                    raise OSError(f"{MCAP_NAME} writer process did not finish")
+                status, err, text, messages = _STATUS.unpack(conn.recv_bytes())
+            except EOFError:
+                raise OSError(f"{MCAP_NAME} writer process ended without finishing") from None
             if status:
                 raise OSError(err or None, text.rstrip(b"\0").decode(errors="replace"))
             self.messages = messages

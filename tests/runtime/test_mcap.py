@@ -345,3 +345,15 @@ def test_a_vanished_parent_leaves_no_file_and_no_process(hw: HwConfig, tmp_path:
     rec._child[1].close()  # type: ignore[index]
     assert os.waitpid(pid, 0)[0] == pid
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_dead_writer_process_is_reported_and_leaves_no_file(hw: HwConfig, tmp_path: Path) -> None:
+    rec = _recorder(hw, tmp_path / MCAP_NAME, 100)
+    pid = rec.writer_pid
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)  # (a zombie until stop() reaps it)
+    rec.frames += bytes(16 * 1000)  # the CAN logger taps on
+    with pytest.raises(OSError):
+        rec.stop()
+    assert _gone(pid)
+    assert list(tmp_path.iterdir()) == []

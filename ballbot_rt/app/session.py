@@ -531,13 +531,17 @@ def run_session(opts: SessionOptions) -> SessionResult:
             except Exception as exc:  # the run's other files still get written
                 log_error = f"can.log not written ({_why(exc)}, {logger.frames_lost} frames lost)"
         if recorder is not None:  # after the CAN logger: its last frames come through its tap
-            try:
-                recorder.stop()
-            except Exception as exc:
-                mcap_error = f"{MCAP_NAME} not written ({_why(exc)})"
+            # a writer process (lockstep) finishes run.mcap while telemetry.npz is written;
+            # _stop_recorder() below waits for it (docs/DESIGN.md §6.7)
+            recorder.begin_stop()
+            if recorder.writer_pid is None:
+                mcap_error = _stop_recorder(recorder)
+                recorder = None
         if live is not None:
             live.stop()
     if run_dir is None:  # failed before anything was started: nothing to write
+        if recorder is not None:
+            _stop_recorder(recorder)
         _restore_handlers(old_handlers)
         for b in closers:
             with contextlib.suppress(Exception):
@@ -559,19 +563,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
     # A full disk must not turn a completed run into a crash: each record is written on
     # its own (atomically: a failed one leaves no temp file), what is missing is listed in
     # summary.json (if that fits) and the result, and the exit code says so.
-    lost = [e for e in (log_error, mcap_error) if e]
+    tel_error: str | None = None
     try:
-        summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
-        summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
-        summary["host_stalls"] = (
-            host_stalls_summary(sim_clock, opts.cfg) if sim_clock is not None else None
-        )
-        summary["can_log"] = log_error or "can.log"
-        summary["frames"]["logged"] = logger.frames if logger is not None else 0
-        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
-        summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
-        summary["live"] = live.stats() if live is not None else None
-        summary["live_dropped"] = live.dropped if live is not None else None
         arrays = tel.arrays()
         meta = {
             "schema": TELEMETRY_SCHEMA,
@@ -587,7 +580,22 @@ def run_session(opts: SessionOptions) -> SessionResult:
         try:
             write_telemetry(run_dir / "telemetry.npz", arrays, meta)
         except OSError as exc:
-            lost.append(f"telemetry.npz not written ({_why(exc)})")
+            tel_error = f"telemetry.npz not written ({_why(exc)})"
+        if recorder is not None:  # the writer process: run.mcap is complete (or not) now
+            mcap_error = _stop_recorder(recorder)
+            recorder = None
+        lost = [e for e in (log_error, mcap_error, tel_error) if e]
+        summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
+        summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
+        summary["host_stalls"] = (
+            host_stalls_summary(sim_clock, opts.cfg) if sim_clock is not None else None
+        )
+        summary["can_log"] = log_error or "can.log"
+        summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
+        summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
+        summary["live"] = live.stats() if live is not None else None
+        summary["live_dropped"] = live.dropped if live is not None else None
         if lost:
             summary["records_incomplete"] = list(lost)
         try:
@@ -599,6 +607,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
         except OSError as exc:
             lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
     finally:
+        if recorder is not None:  # failed above: the writer process does not outlive the run
+            _stop_recorder(recorder)
         # The loop's handlers (a stop request, harmless now) stay until the records are
         # written: a signal must not interrupt the write-up.
         _restore_handlers(old_handlers)
@@ -613,6 +623,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     res = SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
     res.extras["records_incomplete"] = lost
     return res
+
+
+def _stop_recorder(recorder: McapRecorder) -> str | None:
+    """Wait for run.mcap to be complete; what is missing if it could not be written."""
+    try:
+        recorder.stop()
+    except Exception as exc:
+        return f"{MCAP_NAME} not written ({_why(exc)})"
+    return None
 
 
 class _Stopper:

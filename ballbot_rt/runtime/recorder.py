@@ -259,6 +259,8 @@ class McapRecorder:
         self._stop = threading.Event()
         self._child: tuple[int, Any] | None = None  # (pid, connection) of the writer process
         self._sent = 0  # rows handed to the writer process
+        self._final_sent = False
+        self._stopped = False
         if (
             process
             and self.USE_PROCESS
@@ -321,6 +323,26 @@ class McapRecorder:
         while not self._stop.wait(self.BATCH_S):
             del self.frames[:]
 
+    def begin_stop(self) -> None:
+        """Take no more rows or frames; a writer process finishes the file meanwhile.
+
+        The session calls it once the loop and the CAN logger are done, writes telemetry.npz
+        while the writer process encodes the last batch, then waits in :meth:`stop`. Never
+        raises (:meth:`stop` reports).
+        """
+        self._stop.set()
+        if self._child is None or self._final_sent:
+            return
+        self._final_sent = True
+        try:
+            self._thread.join(timeout=self.PROCESS_TIMEOUT_S)
+            if self._thread.is_alive():
+                raise OSError(f"{MCAP_NAME} writer process does not read")
+            if self._error is None:
+                self._send(final=True)
+        except Exception as exc:
+            self._error = self._error or exc
+
     def stop(self) -> None:
         """Stop the thread, record what is left, finish and move ``run.mcap`` into place.
 
@@ -330,6 +352,9 @@ class McapRecorder:
         if self._child is not None:
             self._stop_child()
             return
+        if self._stopped:
+            return
+        self._stopped = True
         self._thread.join(timeout=10.0)
         try:
             if self._error is not None:
@@ -429,14 +454,12 @@ class McapRecorder:
 
     def _stop_child(self) -> None:
         pid, conn = self._child  # type: ignore[misc]
+        self._stopped = True
         try:
-            self._thread.join(timeout=self.PROCESS_TIMEOUT_S)
-            if self._thread.is_alive():
-                raise OSError(f"{MCAP_NAME} writer process does not read")
+            self.begin_stop()
             if self._error is not None:
                 raise self._error
             try:
-                self._send(final=True)
                 if not conn.poll(self.PROCESS_TIMEOUT_S):
                     raise OSError(f"{MCAP_NAME} writer process did not finish")
                 status, err, text, messages = _STATUS.unpack(conn.recv_bytes())

@@ -2,12 +2,17 @@
 
 Per cycle k: :meth:`ControllerLink.send_sync` (counter k mod 16) → the IMU and drives
 answer → :meth:`collect` / :meth:`drain` receive and classify the frames into the reused
-:class:`CycleFrames` → the loop computes → :meth:`send_commands` (``DRIVE_*_CMD`` with the
-same counter). Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
+:class:`CycleFrames` → the loop computes → :meth:`send_commands` (the group command
+``DRIVE_CMD`` of the x and y drives, ``DRIVE_Z_CMD`` with the yaw drive; same counter).
+Heartbeats (≈10 Hz) and the emergency stop are sent from here too.
 
 Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATUS``):
 
-1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted;
+1. CRC (codec) — a bad CRC counts a CRC error; nothing else in the frame is trusted.
+   A drive status carries its sender implicitly (in the CRC, docs/DESIGN.md §4.5): a frame
+   of another node fails the CRC, so it counts as a CRC error (the budget stops the robot),
+   not as ``wrong_sender`` — a CRC that fits another node's id cannot be told from a
+   corrupted frame (1 in 256 corrupted frames fits any given id);
 2. sender — the configured node id, else ``wrong_sender`` (our own id: ``foreign``);
 3. counter against the stream's last accepted one (:class:`E2EReceiver`, profile 1) — a
    REPEATED counter is a frozen/stale stream;
@@ -15,13 +20,17 @@ Classification of a cyclic frame (``IMU_ANGLES``, ``IMU_RATES``, ``DRIVE_*_STATU
    SYNC is fresh; one answering an earlier SYNC arrived late (counted in ``frames_late``)
    and is stale data.
 
-A frame is *fresh* (used for control) when 1–4 pass. The echo proves freshness, so when
+A frame is *fresh* (used for control) when 1–4 pass. A drive's Position is the encoder
+count modulo 2^12 (the DBC field's width): each fresh one is unwrapped against the last
+(the shortest way round; §4.5 bounds ball speed × gap so that this is unambiguous).
+The echo proves freshness, so when
 the profile-1 receiver reports WRONG_SEQUENCE (more frames lost in a row than
 ``max_delta_counter``, e.g. two dropped frames) but the echo matches, the stream is
 re-synchronised on that frame instead of being rejected forever.
 
-Any frame on an id only this controller sends (SYNC, DRIVE_*_CMD, our heartbeat), or any
-frame carrying our sender id, means another node is acting as the controller
+Any frame on an id only this controller sends (SYNC, DRIVE_CMD, DRIVE_Z_CMD, our
+heartbeat) that is valid for some node id (for the commands: whose CRC fits any 4-bit id),
+or any frame carrying our sender id, means another node is acting as the controller
 (``foreign``). Only when the bus hands back our own frames (``receive_own_messages``
 on) are frames with ``is_rx`` False skipped as ours: python-can's socketcan backend sets
 ``is_rx`` False for every frame *created on this host* (the kernel's MSG_DONTROUTE) — on
@@ -41,11 +50,12 @@ from typing import Any
 import can
 
 from ..config import HwConfig
+from ..errors import ConfigError, ProtocolError
 from ..protocol.codec import Codec
 from ..protocol.constants import FAULT_SIGNALS, IMU_STATUS_VALID, fold_fault_values
 from ..protocol.e2e import E2EReceiver, E2EStatus, check_echo
 from ..protocol.profiles import DriveAdapter, adapter_for
-from ..protocol.schedule import CONTROLLER, COUNTER_MASK
+from ..protocol.schedule import CONTROLLER, COUNTER_MASK, position_wrap_counts
 
 # The cyclic answers of one cycle (``Schedule.answers``: angles, rates, drive x, drive y
 # and, when configured, the yaw drive — validated against the DBC) index
@@ -66,6 +76,7 @@ _K_OWN = 7  # an id only the controller sends
 _K_PROFILE = 8  # a drive-profile frame (docs/DESIGN.md §9.1): handed to the adapter
 
 _TWO_PI = 2.0 * math.pi
+_ANY_NODE = range(16)  # every 4-bit node id: who an implicit-sender frame may be from
 _DEG = math.pi / 180.0
 
 
@@ -164,6 +175,25 @@ class CycleFrames:
         return self.n_answers - self.fresh_mask.bit_count()
 
 
+def check_unwrap_bound(cfg: HwConfig, codec: Codec) -> None:
+    """Refuse a config whose fastest plausible ball could move half the wrapping
+    Position's range between two fresh samples (docs/DESIGN.md §4.5)."""
+    half_counts = position_wrap_counts(codec) // 2
+    s = cfg.safety
+    half_rad = half_counts * _TWO_PI / cfg.drive.encoder_counts_per_rev
+    gap_s = (s.sensor_timeout_cycles + 1) * cfg.control.period_s
+    travel_rad = s.sensor_max_ball_speed_radps * gap_s
+    if travel_rad >= half_rad:
+        raise ConfigError(
+            cfg.source,
+            "safety.sensor_timeout_cycles",
+            f"the drives' Position wraps every {2 * half_counts} counts: at "
+            f"safety.sensor_max_ball_speed_radps = {s.sensor_max_ball_speed_radps:g} the ball "
+            f"turns {travel_rad:.3g} rad in {s.sensor_timeout_cycles + 1} cycles at "
+            f"{cfg.control.rate_hz:g} Hz, not below half the wrap ({half_rad:.3g} rad)",
+        )
+
+
 class ControllerLink:
     """The controller node on one python-can bus handle."""
 
@@ -226,14 +256,29 @@ class ControllerLink:
         self._fault_first = _HEADER_VALUES + status_signals.index(FAULT_SIGNALS[0])
 
         self._sync = codec[sched.sync]
-        self._cmd_x = codec[sched.commands[0]]
-        self._cmd_y = codec[sched.commands[1]]
-        self._cmd_z = codec[sched.commands[2]] if self.has_yaw_drive else None
+        # The group command: encode(counter, sender, current_x, current_y, enable); the yaw
+        # drive's: encode(counter, sender, current_z, enable) — check the DBC agrees.
+        self._cmd = codec[sched.commands[0]]
+        self._cmd_z = codec[sched.commands[1]] if self.has_yaw_drive else None
+        layout = [(self._cmd.name, 0, 2), (self._cmd.name, 1, 2)]
+        if self._cmd_z is not None:
+            layout.append((self._cmd_z.name, 0, 1))
+        if list(sched.command_fields) != layout or len(self._cmd.signals) != 3:
+            raise ProtocolError(
+                f"{codec.dbc_path}: the drive commands' fields are {list(sched.command_fields)},"
+                f" the link sends {layout}"
+            )
+        # Position unwrapping (docs/DESIGN.md §4.5): the field's modulus, per drive the last
+        # raw count and the unwrapped count (starting at 0: the first sample is its own value)
+        wrap = position_wrap_counts(codec)
+        self._pos_half = wrap // 2
+        self._pos_mask = wrap - 1
+        self._pos_raw = [0, 0, 0]
+        self._pos_counts = [0, 0, 0]
         self._hb = codec[sched.heartbeats[CONTROLLER]]
         self._estop = estop
         self._msg_sync = self._sync.message(bytes(self._sync.dlc))
-        self._msg_cmd_x = self._cmd_x.message(bytes(self._cmd_x.dlc))
-        self._msg_cmd_y = self._cmd_y.message(bytes(self._cmd_y.dlc))
+        self._msg_cmd = self._cmd.message(bytes(self._cmd.dlc))
         cz = self._cmd_z
         self._msg_cmd_z = cz.message(bytes(cz.dlc)) if cz is not None else None
         self._msg_hb = self._hb.message(bytes(self._hb.dlc))
@@ -336,8 +381,7 @@ class ControllerLink:
             return
         en = 1 if enable else 0
         c = self.sync_counter
-        self._put(self._msg_cmd_x, self._cmd_x.encode(c, self.node_id, current_x_a, en))
-        self._put(self._msg_cmd_y, self._cmd_y.encode(c, self.node_id, current_y_a, en))
+        self._put(self._msg_cmd, self._cmd.encode(c, self.node_id, current_x_a, current_y_a, en))
         if self._cmd_z is not None:
             self._put(self._msg_cmd_z, self._cmd_z.encode(c, self.node_id, current_z_a, en))
 
@@ -366,6 +410,16 @@ class ControllerLink:
             self.tx_errors_total += 1
 
     # --- receiving ------------------------------------------------------------------------
+
+    def _unwrap(self, axis: int, raw: int) -> int:
+        """The drive's encoder count from its wrapped Position: the step since the last
+        fresh one, taken the shortest way round the field's 2^n counts (§4.5)."""
+        half = self._pos_half
+        step = ((raw - self._pos_raw[axis] + half) & self._pos_mask) - half
+        self._pos_raw[axis] = raw
+        counts = self._pos_counts[axis] + step
+        self._pos_counts[axis] = counts
+        return counts
 
     def drain(self) -> None:
         """Handle every frame already queued (lockstep: after ``robot.poll()``)."""
@@ -419,11 +473,18 @@ class ControllerLink:
             f.crc_errors += 1
             self.crc_errors_total += 1
             return
-        if not values[0]:
-            f.crc_errors += 1
-            self.crc_errors_total += 1
-            return
-        sender = values[2]
+        if values[0]:
+            sender = values[2]
+        else:
+            # Implicit sender (§4.5): another node's frame fails our CRC. On an id only we
+            # send, any node's valid frame is foreign — tried on the error path; elsewhere
+            # a CRC that fits another node cannot be told from corruption: a CRC error.
+            who = mc.sender_of(msg.data, _ANY_NODE) if kind == _K_OWN else None
+            if who is None:
+                f.crc_errors += 1
+                self.crc_errors_total += 1
+                return
+            sender = who
         if kind == _K_OWN or sender == self.node_id:
             # mutate: equivalent[0 → 1; < → <=] — no dispatched id is 0x000: same frame named
             if f.foreign_id < 0:
@@ -463,17 +524,17 @@ class ControllerLink:
                 f.dphi_y = values[4] * _DEG
                 f.dyaw = values[5] * _DEG
             elif kind == _K_DRIVE_X:
-                f.theta_x = values[3] * self._counts_to_rad
+                f.theta_x = self._unwrap(0, values[3]) * self._counts_to_rad
                 f.dtheta_x = values[4]
                 f.drive_state_x = values[5]
                 f.fault_bits_x = fold_fault_values(values, self._fault_first)
             elif kind == _K_DRIVE_Y:
-                f.theta_y = values[3] * self._counts_to_rad
+                f.theta_y = self._unwrap(1, values[3]) * self._counts_to_rad
                 f.dtheta_y = values[4]
                 f.drive_state_y = values[5]
                 f.fault_bits_y = fold_fault_values(values, self._fault_first)
             else:
-                f.theta_z = values[3] * self._counts_to_rad
+                f.theta_z = self._unwrap(2, values[3]) * self._counts_to_rad
                 f.dtheta_z = values[4]
                 f.drive_state_z = values[5]
                 f.fault_bits_z = fold_fault_values(values, self._fault_first)

@@ -50,9 +50,10 @@ class ScriptedRobot:
         c, n = self.codec, self.cfg.can.nodes
         while (msg := self.bus.recv(0.0)) is not None:
             m = self.db.get_message_by_frame_id(msg.arbitration_id)
-            if m.name in ("DRIVE_X_CMD", "DRIVE_Y_CMD"):
+            if m.name == "DRIVE_CMD":  # the group command: each drive's field
                 d = m.decode(msg.data)
-                self.commands.append((d["Current"], d["Enable"]))
+                self.commands.append((d["CurrentX"], d["Enable"]))
+                self.commands.append((d["CurrentY"], d["Enable"]))
             elif m.name == "SYNC":
                 k = m.decode(msg.data)["Counter"]
                 if self.i >= len(self.rows):

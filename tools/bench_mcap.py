@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What writing run.mcap costs a lockstep run. Not a test.
 
-    .venv/bin/python tools/bench_mcap.py [--repeat N] [--writers]
+    nice .venv/bin/python tools/bench_mcap.py [--repeat N] [--thread] [--writers]
 
 Runs the lockstep 1m_diag in-process ``--repeat`` times with and without run.mcap
 (interleaved in pairs, A B / B A, so a change of the machine's load hits both alike) and
@@ -9,7 +9,9 @@ prints the load average; the wall time of the whole session (loop + write-up: wh
 waits for), its CPU time and its writer process's — min and median of each; and the
 overhead of run.mcap: of the mins, of the medians, and the median of the pairs' ratios
 (each run against its neighbour, the figure least moved by other processes' load).
-``--writers`` also times the candidate MCAP writers per message (foxglove-sdk
+``--thread`` adds a third variant, interleaved: run.mcap by the in-process writer thread
+instead of the writer process (docs/DESIGN.md §6.7). ``--writers`` also times the
+candidate MCAP writers per message (foxglove-sdk
 ``Channel.log``, the ``mcap`` package's ``Writer.add_message``, this project's block
 writer) on 150 000 messages of 120 bytes.
 """
@@ -29,7 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
-def one_run(mcap: bool, log_dir: Path) -> tuple[float, float, float]:
+def one_run(mcap: bool, log_dir: Path, *, thread: bool = False) -> tuple[float, float, float]:
     """(wall, CPU, writer CPU) seconds of one lockstep 1m_diag session (run_session start to end).
 
     CPU: this process's (every thread); writer CPU: its reaped children's — run.mcap's
@@ -39,6 +41,9 @@ def one_run(mcap: bool, log_dir: Path) -> tuple[float, float, float]:
     from ballbot_rt.app.session import SessionOptions, run_session
     from ballbot_rt.planner.planfile import load_plan
     from ballbot_rt.runtime.loop import RunSpec
+    from ballbot_rt.runtime.recorder import McapRecorder
+
+    McapRecorder.USE_PROCESS = not thread  # --thread: the in-process writer thread
 
     cfg = load_robot_config(None)
     plan = load_plan(REPO / "plans/1m_diag.npz", rate_hz=cfg.control.rate_hz, limits=cfg.limits)
@@ -127,17 +132,24 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--writers", action="store_true", help="also time the candidate writers")
+    ap.add_argument(
+        "--thread",
+        action="store_true",
+        help="also run the in-process writer thread (not the writer process), interleaved",
+    )
     args = ap.parse_args()
     if args.writers:
         writers()
-    times: dict[bool, list[tuple[float, float, float]]] = {False: [], True: []}
+    variants = ["off", "on"] + (["thread"] if args.thread else [])
+    runs: dict[str, list[tuple[float, float, float]]] = {v: [] for v in variants}
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
-        one_run(True, Path(d) / "warm-up")
-        one_run(False, Path(d) / "warm-up")
+        for v in variants:
+            one_run(v != "off", Path(d) / f"warm-up-{v}", thread=v == "thread")
         for i in range(args.repeat):
-            for mcap in (False, True) if i % 2 == 0 else (True, False):
-                times[mcap].append(one_run(mcap, Path(d) / f"{i}-{mcap}"))
+            for v in variants if i % 2 == 0 else variants[::-1]:
+                runs[v].append(one_run(v != "off", Path(d) / f"{i}-{v}", thread=v == "thread"))
+    times = {False: runs["off"], True: runs["on"]}
     load1 = os.getloadavg()
     print(
         f"load average (1, 5, 15 min) before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
@@ -151,16 +163,25 @@ def main() -> int:
             f"{min(cpu):.3f} s, median {statistics.median(cpu):.3f} s; writer process CPU "
             f"median {statistics.median(child):.3f} s  ({args.repeat} runs)"
         )
-    for k, what in ((0, "wall"), (1, "CPU of the run's process")):
-        on = [x[k] for x in times[True]]
-        off = [x[k] for x in times[False]]
-        # each run with run.mcap against its neighbour without (same pair: same load)
-        paired = statistics.median(a / b for a, b in zip(on, off, strict=True))
+    if args.thread:
+        wall, cpu = ([x[k] for x in runs["thread"]] for k in range(2))
         print(
-            f"overhead ({what}): {100 * (min(on) / min(off) - 1):+.1f} % (min), "
-            f"{100 * (statistics.median(on) / statistics.median(off) - 1):+.1f} % (median), "
-            f"{100 * (paired - 1):+.1f} % (median of the pairs)"
+            f"lockstep 1m_diag with run.mcap, writer thread: wall min {min(wall):.3f} s, "
+            f"median {statistics.median(wall):.3f} s; CPU min {min(cpu):.3f} s, median "
+            f"{statistics.median(cpu):.3f} s"
         )
+    for v in variants[1:]:
+        for k, what in ((0, "wall"), (1, "CPU of the run's process")):
+            on = [x[k] for x in runs[v]]
+            off = [x[k] for x in runs["off"]]
+            # each run with run.mcap against its neighbour without (same pair: same load)
+            paired = statistics.median(a / b for a, b in zip(on, off, strict=True))
+            print(
+                f"overhead{' (writer thread)' if v == 'thread' else ''} ({what}): "
+                f"{100 * (min(on) / min(off) - 1):+.1f} % (min), "
+                f"{100 * (statistics.median(on) / statistics.median(off) - 1):+.1f} % (median), "
+                f"{100 * (paired - 1):+.1f} % (median of the pairs)"
+            )
     return 0
 
 

@@ -366,12 +366,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
     # The controller never needs its own frames back (with them, socketcan could not tell
     # ours from another local process's: both arrive with is_rx False — see link.py).
+    # In-process lockstep: every handle on the lockstep transport (docs/DESIGN.md §5.8).
+    shared = opts.sim and spec.lockstep
     bus = open_bus(
         cfg.can,
         interface=interface,
         channel=channel,
         receive_own_messages=False,
         can_filters=filters,
+        lockstep=shared,
     )
     closers: list[Any] = [bus]
     robot = None
@@ -391,12 +394,12 @@ def run_session(opts: SessionOptions) -> SessionResult:
     tel = Telemetry(spec.capacity(cfg))
     link = ControllerLink(bus, codec, cfg, own_messages=False, profile=drive_profile)
     try:
-        log_bus = open_bus(cfg.can, interface=interface, channel=channel)
+        log_bus = open_bus(cfg.can, interface=interface, channel=channel, lockstep=shared)
         closers.append(log_bus)
         if opts.sim:
             from ..sim.nodes import SimulatedRobot
 
-            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel)
+            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel, lockstep=shared)
             closers.append(robot_bus)
             robot = SimulatedRobot(
                 robot_bus,

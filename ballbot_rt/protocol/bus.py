@@ -63,8 +63,12 @@ def open_bus(
     channel: str | None = None,
     receive_own_messages: bool | None = None,
     can_filters: Sequence[dict[str, Any]] | None = None,
+    lockstep: bool = False,
 ) -> can.BusABC:
     """Open the configured bus; keyword arguments override ``can_cfg``.
+
+    ``lockstep`` (``virtual`` only): the in-process lockstep transport
+    (:class:`~.inproc.LockstepBus`, shared read-only frames, docs/DESIGN.md §5.8).
 
     Raises :class:`BusError` when the interface is unsupported or the channel cannot be
     opened (missing, down, not a CAN device, no SocketCAN in the kernel).
@@ -107,9 +111,12 @@ def open_bus(
     sc_log.disabled = True
     try:
         if iface == "virtual":
-            # python-can's virtual bus with a cheaper per-receiver copy (inproc.py).
-            from .inproc import InProcessBus
+            # python-can's virtual bus with a cheaper per-receiver copy (inproc.py); in
+            # lockstep one shared read-only frame for every receiver.
+            from .inproc import InProcessBus, LockstepBus
 
+            if lockstep:
+                return LockstepBus(channel=chan, **resolved)
             return InProcessBus(channel=chan, **resolved)
         return can.Bus(interface=iface, channel=chan, ignore_config=True, **resolved)
     except OSError as exc:

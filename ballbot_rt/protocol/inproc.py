@@ -13,6 +13,7 @@ handle a C-implemented ``queue.SimpleQueue``. It interoperates with plain python
 
 from __future__ import annotations
 
+import collections
 import queue
 import time
 from typing import Any
@@ -61,3 +62,134 @@ class InProcessBus(_virtual.VirtualBus):
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
                 raise can.CanOperationError("a receiver's queue on this channel is full") from None
+
+
+# --- lockstep: one shared, immutable frame per send ------------------------------------------
+
+
+class Frame(can.Message):
+    """A received classic data frame shared by every lockstep receiver: read-only.
+
+    A :class:`can.Message` (isinstance holds, every attribute reads as usual) whose fixed
+    flags are class constants — a standard 11-bit id, not remote, not an error frame, not
+    FD, received (``is_rx`` True) — so a send builds one object with four fields, and its
+    ``data`` is ``bytes``: no receiver can change what another one reads.
+    """
+
+    __slots__ = ()
+    # Class constants shadow can.Message's slots: they read as usual and cannot be set.
+    is_extended_id = False
+    is_remote_frame = False
+    is_error_frame = False
+    is_fd = False
+    is_rx = True
+    bitrate_switch = False
+    error_state_indicator = False
+
+    def __init__(self, timestamp: float, arbitration_id: int, data: bytes, channel: Any) -> None:
+        self.timestamp = timestamp
+        self.arbitration_id = arbitration_id
+        self.data = data
+        self.dlc = len(data)
+        self.channel = channel
+
+
+class _FrameQueue(collections.deque):  # type: ignore[type-arg]
+    """A lockstep handle's receive queue (one consumer: the handle's owner thread).
+
+    ``deque.append``/``popleft`` are atomic in CPython; ``put`` lets a plain python-can
+    ``virtual`` handle on the same channel deliver to it (it never blocks: unbounded).
+    """
+
+    __slots__ = ()
+
+    def put(self, item: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        """python-can's queue interface: append ``item``."""
+        self.append(item)
+
+
+class LockstepBus(_virtual.VirtualBus):
+    """The in-process bus of a lockstep run (docs/DESIGN.md §5.8): frames are not copied.
+
+    Same channel registry as python-can's ``virtual`` bus (it interoperates with plain and
+    :class:`InProcessBus` handles on the channel, which still get their own
+    :class:`can.Message` copies), but a classic data frame reaches every lockstep handle as
+    one shared read-only :class:`Frame`, through a deque; ``recv`` skips python-can's
+    generic receive loop (and its per-frame debug logging call). A lockstep run's handles
+    are all read without waiting — the simulator answers inside ``poll``; a ``recv`` with
+    a timeout on an empty queue sleeps in short slices until a frame or the timeout.
+    """
+
+    WAIT_SLICE_S = 0.0002
+
+    def __init__(self, channel: Any = None, receive_own_messages: bool = False, **kwargs: Any):
+        super().__init__(channel=channel, receive_own_messages=receive_own_messages, **kwargs)
+        with _virtual.channels_lock:
+            fast = _FrameQueue()
+            idx = next(i for i, q in enumerate(self.channel) if q is self.queue)
+            self.channel[idx] = fast
+            self.queue = fast  # type: ignore[assignment]
+        self._popleft = fast.popleft
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """python-can ``send``: one shared :class:`Frame` (other handles: a copy each)."""
+        if not self._open:
+            self._check_if_open()
+        own = self.queue
+        channel = self.channel
+        if (
+            msg.is_extended_id
+            or msg.is_remote_frame
+            or msg.is_error_frame
+            or msg.is_fd
+            or self.receive_own_messages
+            or self.preserve_timestamps
+        ):
+            return InProcessBus.send(self, msg, timeout)  # type: ignore[arg-type]
+        frame = Frame(time.time(), msg.arbitration_id, bytes(msg.data), self.channel_id)
+        for bus_queue in channel:
+            if bus_queue is own:
+                continue
+            if type(bus_queue) is _FrameQueue:
+                bus_queue.append(frame)
+            else:  # a python-can or InProcessBus handle: its own mutable copy
+                bus_queue.put(
+                    can.Message(
+                        timestamp=frame.timestamp,
+                        arbitration_id=frame.arbitration_id,
+                        is_extended_id=False,
+                        channel=frame.channel,
+                        dlc=frame.dlc,
+                        data=frame.data,
+                        is_rx=True,
+                        check=False,
+                    ),
+                    block=True,
+                    timeout=timeout,
+                )
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame (None after ``timeout`` [s]; None waits indefinitely)."""
+        if self._filters is None and self._open:  # the common case: no filters
+            if self.queue:
+                return self._popleft()
+            if timeout == 0.0:
+                return None
+        return self._recv_slow(timeout)
+
+    def _recv_slow(self, timeout: float | None) -> can.Message | None:
+        self._check_if_open()
+        q = self.queue
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            while q:
+                msg = self._popleft()
+                if self._filters is None or self._matches_filters(msg):
+                    return msg
+            if end is not None:
+                left = end - time.monotonic()
+                if left <= 0.0:
+                    return None
+                time.sleep(min(left, self.WAIT_SLICE_S))
+            else:
+                time.sleep(self.WAIT_SLICE_S)

@@ -187,6 +187,7 @@ class Plant:
         # Constants of Eq. 1 (α, β, γ, β g / r), friction, drive, step.
         self._a = p.alpha
         self._b = p.beta
+        self._b2 = 2.0 * p.beta  # 2β (exact): m22 = α + γ + 2β cos φ
         self._ag = p.alpha + p.gamma
         self._k = p.beta * p.g_mps2 / p.r_ball_m
         self._dc = p.d_coulomb_nm
@@ -240,9 +241,35 @@ class Plant:
 
     def advance(self, n_substeps: int) -> None:
         """Integrate ``n_substeps`` sub-steps of h [s] each."""
-        step = self.step
-        for _ in range(n_substeps):
-            step()
+        if self.fallen or self._yaw_active():
+            step = self.step
+            for _ in range(n_substeps):
+                step()
+            return
+        # Planar and upright (the common case): :meth:`step` without the yaw terms, which
+        # stay exactly 0 over these sub-steps (nothing turns the body between two inputs).
+        h, e_half, e_full = self._h, self._e_half, self._e_full
+        step_plane = self._step_plane
+        px, py = self.planes
+        fall = self._fall
+        for i in range(n_substeps):
+            step_plane(px, h, e_half, e_full)
+            step_plane(py, h, e_half, e_full)
+            self.steps += 1
+            if px.phi >= fall or px.phi <= -fall or py.phi >= fall or py.phi <= -fall:
+                self._fall_over()
+                self.steps += n_substeps - 1 - i  # a fallen robot lies still; time runs
+                return
+
+    def _yaw_active(self) -> bool:
+        """True if the body yaws (or has turned): :meth:`step` must do its yaw terms."""
+        return (
+            self.yaw != 0.0
+            or self.dyaw != 0.0
+            or self.tau_yaw_nm != 0.0
+            or self.yaw_current_target_a != 0.0
+            or self.yaw_current_a != 0.0
+        )
 
     def step(self) -> None:
         """Integrate both planes by one sub-step h (a fallen robot lies still; time runs)."""
@@ -333,14 +360,17 @@ class Plant:
         dc = self._dc
         if dc > 0.0:
             dth = pl.dtheta
-            if dth == 0.0 or (-self._band < dth < self._band):
-                f_hold = self._hold_torque(pl, kt * i0)
+            band = self._band
+            if dth == 0.0 or (-band < dth < band):
+                hold_torque = self._hold_torque
+                f_hold = hold_torque(pl, kt * i0)
                 if -dc <= f_hold <= dc:
-                    self._lock(pl)
+                    if dth != 0.0:
+                        self._lock(pl)
                     ph0, dph0 = pl.phi, pl.dphi
                     self._stick(pl, h)
                     pl.current_a = i_full
-                    f_end = self._hold_torque(pl, kt * i_full)
+                    f_end = hold_torque(pl, kt * i_full)
                     if -dc <= f_end <= dc:
                         pl.friction_nm = f_hold
                         pl.stuck = True
@@ -471,6 +501,7 @@ class Plant:
         """One RK4 step of the full plane (Eq. 1) with Coulomb part ``f_c`` held fixed."""
         a = self._a
         b = self._b
+        b2 = self._b2
         ag = self._ag
         k = self._k
         dv = self._dv
@@ -483,7 +514,7 @@ class Plant:
         s = sin(ph)
         c = cos(ph)
         m12 = a + b * c
-        m22 = ag + 2.0 * b * c
+        m22 = ag + b2 * c
         cor = b * s * v * v
         r1 = tau0 + cor - f_c - dv * w
         r2 = cor + k * s + tb
@@ -499,7 +530,7 @@ class Plant:
         s = sin(ph2)
         c = cos(ph2)
         m12 = a + b * c
-        m22 = ag + 2.0 * b * c
+        m22 = ag + b2 * c
         cor = b * s * v2 * v2
         r1 = tau_half + cor - f_c - dv * w2
         r2 = cor + k * s + tb
@@ -514,7 +545,7 @@ class Plant:
         s = sin(ph3)
         c = cos(ph3)
         m12 = a + b * c
-        m22 = ag + 2.0 * b * c
+        m22 = ag + b2 * c
         cor = b * s * v3 * v3
         r1 = tau_half + cor - f_c - dv * w3
         r2 = cor + k * s + tb
@@ -529,7 +560,7 @@ class Plant:
         s = sin(ph4)
         c = cos(ph4)
         m12 = a + b * c
-        m22 = ag + 2.0 * b * c
+        m22 = ag + b2 * c
         cor = b * s * v4 * v4
         r1 = tau_full + cor - f_c - dv * w4
         r2 = cor + k * s + tb
@@ -549,6 +580,7 @@ class Plant:
         Second row of Eq. 1 with θ̈ = 0: m22(φ) φ̈ = β sin φ φ̇² + (β g / r) sin φ + τ_ext.
         """
         b = self._b
+        b2 = self._b2
         ag = self._ag
         k = self._k
         tb = pl.tau_body_nm
@@ -558,19 +590,19 @@ class Plant:
         hh = 0.5 * h
 
         s = sin(ph)
-        k1v = (b * s * v * v + k * s + tb) / (ag + 2.0 * b * cos(ph))
+        k1v = (b * s * v * v + k * s + tb) / (ag + b2 * cos(ph))
         v2 = v + hh * k1v
         ph2 = ph + hh * v
         s = sin(ph2)
-        k2v = (b * s * v2 * v2 + k * s + tb) / (ag + 2.0 * b * cos(ph2))
+        k2v = (b * s * v2 * v2 + k * s + tb) / (ag + b2 * cos(ph2))
         v3 = v + hh * k2v
         ph3 = ph + hh * v2
         s = sin(ph3)
-        k3v = (b * s * v3 * v3 + k * s + tb) / (ag + 2.0 * b * cos(ph3))
+        k3v = (b * s * v3 * v3 + k * s + tb) / (ag + b2 * cos(ph3))
         v4 = v + h * k3v
         ph4 = ph + h * v3
         s = sin(ph4)
-        k4v = (b * s * v4 * v4 + k * s + tb) / (ag + 2.0 * b * cos(ph4))
+        k4v = (b * s * v4 * v4 + k * s + tb) / (ag + b2 * cos(ph4))
         h6 = h / 6.0
         pl.phi = ph + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4)
         pl.dphi = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)

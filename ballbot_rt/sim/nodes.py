@@ -294,6 +294,9 @@ class SimulatedRobot:
         # run's summary judges tracking by it (``summary.json`` ``sim_truth``).
         self.truth_pos_m = np.zeros((max(0, int(truth_rows)), 2))
         self._truth_rows = self.truth_pos_m.shape[0]
+        self._truth_flat = memoryview(self.truth_pos_m.reshape(-1))  # row i: [2i], [2i + 1]
+        # fault bits → the status frame's fault signals (one tuple per bit pattern seen)
+        self._fault_values: dict[int, tuple[int, ...]] = {0: fault_bits(0)}
 
     # --- public API ---------------------------------------------------------------------
 
@@ -405,10 +408,11 @@ class SimulatedRobot:
             now = mono
         i = self.sync_count
         if i < self._truth_rows:
-            self.truth_pos_m[i] = self.plant.world_position_m()
+            flat = self._truth_flat
+            flat[2 * i], flat[2 * i + 1] = self.plant.world_position_m()
         self.sync_count += 1
         self.sync_counter = counter
-        t = self.plant.t_s
+        t = now if self.lockstep else self.plant.t_s
         if self._has_faults:
             self._update_faults(t)
         if self.odrive is not None:
@@ -537,28 +541,23 @@ class SimulatedRobot:
         cpr = self._cpr
         pos_half, pos_mod = self._pos_half, self._pos_mod
         plant = self.plant
+        fault_values = self._fault_values
+        send = self._send
         for d in self.drives:
             pos = (encoder_counts(plant.encoder_angle_rad(d.axis), cpr) + pos_half) % pos_mod
             pos -= pos_half
             vel = plant.encoder_rate_radps(d.axis)
             f = d.faults
+            fv = fault_values.get(f)
+            if fv is None:
+                fv = fault_values[f] = fault_bits(f)
             mc = self._m_status[d.axis]
             if self._has_faults and self._active[d.name]:
                 pos, vel = self._frozen_values(d.name, (pos, vel))
-                values = (pos, vel, d.state, *fault_bits(f))
+                values = (pos, vel, d.state, *fv)
                 self._emit_faulty(d.name, mc, counter, values, node_id=d.node_id)
             else:
-                self._send(
-                    mc,
-                    mc.encode(
-                        counter,
-                        d.node_id,
-                        pos,
-                        vel,
-                        d.state,
-                        *fault_bits(f),
-                    ),
-                )
+                send(mc, mc.encode(counter, d.node_id, pos, vel, d.state, *fv))
 
     def _heartbeats(self) -> None:
         started = self.sync_count > 0

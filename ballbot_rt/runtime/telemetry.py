@@ -5,8 +5,9 @@
   allocation, no I/O). After the run :meth:`Telemetry.arrays` gives the docs/DESIGN.md §6.4
   arrays ((N, 2) columns (x, y) for per-plane quantities), N = cycles run.
 * :class:`CanLogger` — ``can.log`` in candump format (python-can's
-  :class:`can.CanutilsLogWriter`), fed by a :class:`can.Notifier` thread reading a
-  *second* bus handle on the same channel: the logging never runs on the loop thread.
+  :class:`can.CanutilsLogWriter` lines, :class:`CandumpWriter` formats them a batch at a
+  time), fed by a thread reading a *second* bus handle on the same channel: the logging
+  never runs on the loop thread.
 * :func:`write_run_dir` — ``telemetry.npz`` and ``summary.json``, each written atomically
   (temp file in the same directory, fsync, ``os.replace``).
 
@@ -172,12 +173,71 @@ def load_telemetry(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
 # --- CAN log ----------------------------------------------------------------------------
 
 
+class CandumpWriter:
+    """``candump -L`` lines exactly as python-can's :class:`can.CanutilsLogWriter` writes
+    them, a batch of frames at a time: one f-string per classic frame and one file write per
+    batch (python-can's writer: string concatenation and a file write per frame — the CAN
+    logger's whole cost, on the GIL the loop needs; docs/DESIGN.md §5.8). Error, extended,
+    remote and FD frames go through python-can's own writer, in order.
+    """
+
+    def __init__(self, path: Path, channel: str) -> None:
+        import can
+
+        self._pc = can.CanutilsLogWriter(path, channel=channel)  # opens the file
+        self._write = self._pc.file.write
+        self._chan_key: Any = None  # the last frame's channel object and its text
+        self._chan_text = ""
+
+    def _channel_text(self, channel: Any) -> str:
+        """The channel word python-can writes for ``channel`` (None: the writer's)."""
+        ch = channel if channel is not None else self._pc.channel
+        if isinstance(ch, int) or (isinstance(ch, str) and ch.isdigit()):
+            ch = f"can{ch}"
+        return f"{ch}"
+
+    def write_frames(self, msgs: list[Any]) -> None:
+        """Append the lines of ``msgs`` (raises :class:`OSError` if the file cannot take them)."""
+        pc = self._pc
+        lines: list[str] = []
+        last = pc.last_timestamp
+        chan_key, chan_text = self._chan_key, self._chan_text
+        rx_eol, tx_eol = " R\n", " T\n"
+        for msg in msgs:
+            if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+                if lines:
+                    self._write("".join(lines))
+                    lines.clear()
+                pc.on_message_received(msg)
+                last = pc.last_timestamp
+                continue
+            ts = msg.timestamp
+            if last is None:  # python-can: the first frame's time is the floor for all
+                last = pc.last_timestamp = ts or 0.0
+            if ts is None or ts < last:
+                ts = last
+            ch = msg.channel
+            if ch is not chan_key or chan_key is None:
+                chan_key, chan_text = ch, self._channel_text(ch)
+            lines.append(
+                f"({ts:f}) {chan_text} {msg.arbitration_id:03X}#{msg.data.hex().upper()}"
+                f"{rx_eol if msg.is_rx else tx_eol}"
+            )
+        self._chan_key, self._chan_text = chan_key, chan_text
+        if lines:
+            self._write("".join(lines))
+
+    def stop(self) -> None:
+        """Flush and close the file."""
+        self._pc.stop()
+
+
 class CanLogger:
     """``can.log`` (candump format) from a second bus handle, on its own (non-RT) thread.
 
-    python-can's :class:`can.CanutilsLogWriter` formats the lines; a plain reader thread
-    feeds it (not :class:`can.Notifier`, whose ``stop`` closes the writer before the
-    frames still queued on the handle could be written). The file is written to
+    :class:`CandumpWriter` writes python-can's candump lines; a plain reader thread feeds
+    it a batch at a time (not :class:`can.Notifier`, whose ``stop`` closes the writer
+    before the frames still queued on the handle could be written). The file is written to
     ``can.log.tmp-XXXX`` while running and moved into place by :meth:`stop`, so a reader
     never sees a half-written log under the final name; every frame the handle received
     is in it.
@@ -193,8 +253,6 @@ class CanLogger:
     def __init__(
         self, bus: Any, path: Path, channel_name: str, *, tap: list[Any] | None = None
     ) -> None:
-        import can
-
         self.path = path
         self._bus = bus
         # The same atomic path (and permissions) as telemetry.npz and summary.json.
@@ -202,7 +260,7 @@ class CanLogger:
         self._tmp = self._staged.tmp
         try:
             # candump lines are "(ts) CHANNEL ID#DATA": the channel must be one word.
-            self._writer = can.CanutilsLogWriter(self._tmp, channel=channel_name.replace(" ", "_"))
+            self._writer = CandumpWriter(self._tmp, channel=channel_name.replace(" ", "_"))
         except BaseException:
             self._staged.discard()
             raise
@@ -224,20 +282,24 @@ class CanLogger:
     def _pump(self) -> None:
         """Write (or, after a write error, count as lost) every frame queued on the handle."""
         recv = self._bus.recv
-        tap = self._tap
+        batch: list[Any] = []
+        append = batch.append
         while (msg := recv(0.0)) is not None:
-            if tap is not None:
-                tap.append(msg)
-            if self.write_error is not None:
-                self.frames_lost += 1
-                continue
-            try:
-                self._writer.on_message_received(msg)
-                self.frames += 1
-            except OSError as exc:
-                self.write_error = exc
-                self.frames_lost += 1
-                self._discard()
+            append(msg)
+        if not batch:
+            return
+        if self._tap is not None:
+            self._tap.extend(batch)
+        if self.write_error is not None:
+            self.frames_lost += len(batch)
+            return
+        try:
+            self._writer.write_frames(batch)
+            self.frames += len(batch)
+        except OSError as exc:  # the batch is lost with the file
+            self.write_error = exc
+            self.frames_lost += len(batch)
+            self._discard()
 
     def _discard(self) -> None:
         """Close the writer whatever state its file is in and remove the temp file."""

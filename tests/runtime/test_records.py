@@ -20,7 +20,7 @@ from ballbot_rt.app import session as session_mod
 from ballbot_rt.config import HwConfig
 from ballbot_rt.errors import EXIT_RECORDS_INCOMPLETE
 from ballbot_rt.protocol.bus import open_bus
-from ballbot_rt.runtime.telemetry import CanLogger
+from ballbot_rt.runtime.telemetry import CandumpWriter, CanLogger
 
 from .conftest import session
 
@@ -30,16 +30,17 @@ def _enospc(*_args, **_kwargs):
 
 
 def _full_after(n_frames: int):
-    write = can.CanutilsLogWriter.on_message_received
+    """CandumpWriter.write_frames failing once more than ``n_frames`` frames came (ENOSPC)."""
+    write = CandumpWriter.write_frames
     count = {"n": 0}
 
-    def on_message_received(self, msg):
-        count["n"] += 1
+    def write_frames(self, msgs):
+        count["n"] += len(msgs)
         if count["n"] > n_frames:
             _enospc()
-        write(self, msg)
+        write(self, msgs)
 
-    return on_message_received
+    return write_frames
 
 
 def _temp_files(d: Path) -> list[Path]:
@@ -54,7 +55,7 @@ def undisturbed(hw: HwConfig, tmp_path_factory) -> dict[str, np.ndarray]:
 
 
 def test_can_log_and_telemetry_lost_exit_4(hw, tmp_path, monkeypatch, undisturbed) -> None:
-    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(200))
+    monkeypatch.setattr(CandumpWriter, "write_frames", _full_after(200))
     monkeypatch.setattr(session_mod, "write_telemetry", _enospc)
     res = session(hw, tmp_path, balance_duration_s=1.0)
     assert res.exit_code == EXIT_RECORDS_INCOMPLETE == 4
@@ -76,7 +77,7 @@ def test_can_log_and_telemetry_lost_exit_4(hw, tmp_path, monkeypatch, undisturbe
 def test_nothing_fits_not_even_the_summary(hw, tmp_path, monkeypatch) -> None:
     import ballbot_rt.fileio as fileio
 
-    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(0))
+    monkeypatch.setattr(CandumpWriter, "write_frames", _full_after(0))
     real = fileio.Path.write_bytes
     monkeypatch.setattr(
         fileio.Path,
@@ -107,11 +108,16 @@ def test_can_logger_keeps_draining_after_a_write_error(hw, tmp_path, monkeypatch
     channel = "records-logger"
     bus = open_bus(hw.can, interface="virtual", channel=channel)
     tx = open_bus(hw.can, interface="virtual", channel=channel)
-    monkeypatch.setattr(can.CanutilsLogWriter, "on_message_received", _full_after(5))
+    monkeypatch.setattr(CandumpWriter, "write_frames", _full_after(5))
+    monkeypatch.setattr(CanLogger, "BATCH_S", 1e6)  # the batches are pumped here, by hand
     logger = CanLogger(bus, tmp_path / "can.log", channel)
     try:
         for i in range(50):
             tx.send(can.Message(arbitration_id=0x100 + i, data=b"\x01", is_extended_id=False))
+            if i == 4:
+                logger._pump()  # the first batch, 5 frames, is written
+            elif i % 10 == 9:
+                logger._pump()  # the disk is full from the second batch on
         with pytest.raises(OSError, match="No space"):
             logger.stop()
         assert logger.frames == 5 and logger.frames_lost == 45

@@ -39,6 +39,15 @@ class E2EStatus(enum.IntEnum):
 ACCEPTED = frozenset((E2EStatus.OK, E2EStatus.OK_SOME_LOST))
 """Statuses whose data may be used."""
 
+# The members as module constants for the per-frame checks: an enum member lookup costs
+# ≈ 0.1 µs on CPython 3.11 (docs/DESIGN.md §5.8), a module global ≈ 0.02 µs.
+_OK = E2EStatus.OK
+_REPEATED = E2EStatus.REPEATED
+_OK_SOME_LOST = E2EStatus.OK_SOME_LOST
+_WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
+_CRC_ERROR = E2EStatus.CRC_ERROR
+_WRONG_SENDER = E2EStatus.WRONG_SENDER
+
 
 class E2EReceiver:
     """Counter/CRC/sender classification of one E2E-protected stream (profile 1)."""
@@ -67,27 +76,27 @@ class E2EReceiver:
     def check(self, crc_ok: bool, counter: int, sender: int) -> E2EStatus:
         """Classify a frame by CRC, sender, then counter; OK / OK_SOME_LOST accept it."""
         if not crc_ok:
-            return E2EStatus.CRC_ERROR
+            return _CRC_ERROR
         if sender != self.expected_sender:
-            return E2EStatus.WRONG_SENDER
+            return _WRONG_SENDER
         counter &= _COUNTER_MASK
         last = self._last
         if last < 0:
             self._last = counter
             self.lost = 0  # mutate: equivalent — already 0 whenever _last < 0 (init, reset)
-            return E2EStatus.OK
+            return _OK
         delta = (counter - last) & _COUNTER_MASK
         if delta == 1:
             self._last = counter
             self.lost = 0
-            return E2EStatus.OK
+            return _OK
         if delta == 0:
-            return E2EStatus.REPEATED
+            return _REPEATED
         if delta <= self.max_delta_counter:
             self._last = counter
             self.lost = delta - 1
-            return E2EStatus.OK_SOME_LOST
-        return E2EStatus.WRONG_SEQUENCE
+            return _OK_SOME_LOST
+        return _WRONG_SEQUENCE
 
 
 def check_echo(
@@ -99,12 +108,12 @@ def check_echo(
     SYNC (a late frame of the last cycle: stale); WRONG_SEQUENCE for any other counter.
     """
     if not crc_ok:
-        return E2EStatus.CRC_ERROR
+        return _CRC_ERROR
     if sender != expected_sender:
-        return E2EStatus.WRONG_SENDER
+        return _WRONG_SENDER
     delta = (sync_counter - counter) & _COUNTER_MASK
     if delta == 0:
-        return E2EStatus.OK
+        return _OK
     if delta == 1:
-        return E2EStatus.REPEATED
-    return E2EStatus.WRONG_SEQUENCE
+        return _REPEATED
+    return _WRONG_SEQUENCE

@@ -67,6 +67,10 @@ _K_PROFILE = 8  # a drive-profile frame (docs/DESIGN.md §9.1): handed to the ad
 
 _TWO_PI = 2.0 * math.pi
 _DEG = math.pi / 180.0
+# E2E verdicts as module constants (an enum member lookup per frame costs ≈ 0.1 µs)
+_E2E_OK = E2EStatus.OK
+_E2E_REPEATED = E2EStatus.REPEATED
+_E2E_WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
 
 
 class CycleFrames:
@@ -441,13 +445,13 @@ class ControllerLink:
             rx = self._rx[index]
             st = rx.check(True, counter, sender)
             echo = check_echo(True, counter, sender, expected, self.sync_counter)
-            if st is E2EStatus.REPEATED or echo is not E2EStatus.OK:
+            if st is _E2E_REPEATED or echo is not _E2E_OK:
                 # A frozen counter, or the answer to an earlier SYNC (late): stale data.
                 f.stale[index] = True
-                if echo is E2EStatus.REPEATED:
+                if echo is _E2E_REPEATED:
                     f.frames_late += 1
                 return
-            if st is E2EStatus.WRONG_SEQUENCE:  # echo matches: re-synchronise the stream
+            if st is _E2E_WRONG_SEQUENCE:  # echo matches: re-synchronise the stream
                 rx.reset()
                 # mutate: equivalent[True → False] — the SYNC echo still proves each frame fresh
                 rx.check(True, counter, sender)

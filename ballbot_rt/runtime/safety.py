@@ -31,6 +31,14 @@ if TYPE_CHECKING:
 
 DRIVE_STATE_FAULT = int(DriveState.FAULT)  # plain ints: compared on the per-cycle path
 NODE_STATE_FAULT = int(NodeState.FAULT)
+# States as module constants for the per-cycle checks (an enum member lookup ≈ 0.1 µs)
+_INIT, _BALANCE, _TRACK, _HOLD, _STOP = (
+    State.INIT,
+    State.BALANCE,
+    State.TRACK,
+    State.HOLD,
+    State.STOP,
+)
 _YAW_MAX_RAD = math.pi  # a yaw is an angle in [−π, π): beyond it (or NaN) is no reading
 
 #: Relative tolerance for "the plan was made for this model" (the planner stores the exact
@@ -172,9 +180,9 @@ class SafetyMonitor:
         # Before arming, nodes may still be booting: no timeouts yet. A STOP requested
         # before the robot was ever armed (Ctrl-C while waiting for nodes) stays unarmed,
         # so it ends as the controlled stop it is, not as a sensor timeout.
-        if state is not State.INIT and state is not State.STOP:
+        if state is not _INIT and state is not _STOP:
             self._was_armed = True
-        armed = self._was_armed and state is not State.INIT
+        armed = self._was_armed and state is not _INIT
 
         # --- someone else on the bus ----------------------------------------------------
         if f.foreign_id >= 0:
@@ -257,12 +265,7 @@ class SafetyMonitor:
             )
 
         # --- the robot -------------------------------------------------------------------
-        if (
-            state is State.BALANCE
-            or state is State.TRACK
-            or state is State.HOLD
-            or (state is State.STOP)
-        ):
+        if state is _BALANCE or state is _TRACK or state is _HOLD or (state is _STOP):
             lim = self._tilt_limit_rad
             if abs(f.phi_x) > lim or abs(f.phi_y) > lim:
                 return Fault(
@@ -277,7 +280,7 @@ class SafetyMonitor:
                     f"tilt rate ({math.degrees(f.dphi_x):.1f}, "
                     f"{math.degrees(f.dphi_y):.1f}) °/s beyond ±{math.degrees(rlim):g} °/s",
                 )
-        if (state is State.TRACK or state is State.HOLD) and tracking_error_m > self._max_track_m:
+        if (state is _TRACK or state is _HOLD) and tracking_error_m > self._max_track_m:
             return Fault(
                 FaultReason.TRACKING_ERROR,
                 f"{tracking_error_m:.3f} m from the plan "

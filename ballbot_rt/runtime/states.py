@@ -33,6 +33,9 @@ class State(enum.IntEnum):
 
 #: States in which the balancing controller acts on the robot.
 BALANCING_STATES = frozenset({State.BALANCE, State.TRACK, State.HOLD, State.STOP})
+# The members as module constants for the per-cycle methods (an enum member lookup ≈ 0.1 µs)
+_INIT, _ARMED, _BALANCE, _TRACK = State.INIT, State.ARMED, State.BALANCE, State.TRACK
+_HOLD, _STOP, _FAULT = State.HOLD, State.STOP, State.FAULT
 
 
 class StateMachine:
@@ -118,35 +121,35 @@ class StateMachine:
             self._t_start = t
             self.t_entered = t
         st = self.state
-        if st is State.INIT:
+        if st is _INIT:
             if nodes_ready:
-                self._enter(State.ARMED, t)
+                self._enter(_ARMED, t)
             elif t - self._t_start > self._arm_timeout_s:
                 self._arm_fault(cycle, "not all nodes heard / sensors not valid")
-        elif st is State.ARMED:
+        elif st is _ARMED:
             if tilt_abs_max_rad <= self._arm_upright_rad and nodes_ready:
                 if self._upright_since is None:
                     self._upright_since = t
                 if t - self._upright_since >= self._arm_hold_s:
-                    self._enter(State.BALANCE, t)
+                    self._enter(_BALANCE, t)
             else:
                 self._upright_since = None
-            if self.state is State.ARMED and t - self._t_start > self._arm_timeout_s:
+            if self.state is _ARMED and t - self._t_start > self._arm_timeout_s:
                 self._arm_fault(cycle, "robot not upright within the arming window")
-        elif st is State.BALANCE:
+        elif st is _BALANCE:
             if self._plan_duration_s is None:
                 if t - self.t_entered >= self._balance_duration_s:
                     self.request_stop(t, "completed")
             elif t - self.t_entered >= self._settle_s:
-                self._enter(State.TRACK, t)
+                self._enter(_TRACK, t)
                 self.tracking_started = True
-        elif st is State.TRACK:
+        elif st is _TRACK:
             if self._plan_duration_s is not None and plan_time_s >= self._plan_duration_s:
-                self._enter(State.HOLD, t)
-        elif st is State.HOLD:
+                self._enter(_HOLD, t)
+        elif st is _HOLD:
             if t - self.t_entered >= self._hold_s:
                 self.request_stop(t, "completed")
-        elif st is State.STOP and t - self.t_entered >= self._stop_ramp_s:
+        elif st is _STOP and t - self.t_entered >= self._stop_ramp_s:
             self.done = True
         return self.state
 
@@ -176,9 +179,9 @@ class StateMachine:
     def current_scale(self, t: float) -> float:
         """Factor applied to the control output's current this cycle (1 when balancing, the STOP ramp, else 0)."""
         st = self.state
-        if st is State.BALANCE or st is State.TRACK or st is State.HOLD:
+        if st is _BALANCE or st is _TRACK or st is _HOLD:
             return 1.0
-        if st is State.STOP:
+        if st is _STOP:
             if self.done:
                 return 0.0
             remaining = 1.0 - (t - self.t_entered) / self._stop_ramp_s
@@ -199,7 +202,8 @@ class StateMachine:
     @property
     def balancing(self) -> bool:
         """True in BALANCE, TRACK, HOLD or STOP (BALANCING_STATES)."""
-        return self.state in BALANCING_STATES
+        st = self.state  # identity, not the frozenset: hashing an IntEnum is a Python call
+        return st is _BALANCE or st is _TRACK or st is _HOLD or st is _STOP
 
     def _enter(self, state: State, t: float) -> None:
         self.state = state

@@ -72,6 +72,8 @@ _DEG = 180.0 / math.pi
 _TIME_EPS_S = 1e-9  # comparisons of times that are sums of periods
 _WATCHDOG = int(DriveFault.WATCHDOG)
 _ESTOP = int(DriveFault.ESTOP)
+# members as module constants (an enum member lookup ≈ 0.1 µs; read per drive per SYNC)
+_DS_FAULT, _DS_ENABLED, _DS_DISABLED = DriveState.FAULT, DriveState.ENABLED, DriveState.DISABLED
 
 
 class DriveNode:
@@ -109,8 +111,8 @@ class DriveNode:
     def state(self) -> DriveState:
         """FAULT on any fault bit or a fall, else ENABLED or DISABLED."""
         if self.faults or self.fallen:
-            return DriveState.FAULT
-        return DriveState.ENABLED if self.enabled else DriveState.DISABLED
+            return _DS_FAULT
+        return _DS_ENABLED if self.enabled else _DS_DISABLED
 
     @property
     def node_state(self) -> NodeState:

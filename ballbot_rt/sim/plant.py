@@ -780,11 +780,21 @@ class ImuModel:
         slot = self._ring[self._head]
         plant.imu_truth(slot)
         n, nr, bias = self._noise, self._rate_noise, self._bias
-        # (truth + bias) + noise, in this order: the sums are bit-for-bit those of before
-        slot.pitch_rad = slot.pitch_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
-        slot.roll_rad = slot.roll_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
-        slot.pitch_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
-        slot.roll_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
+        i = self._zi
+        if n > 0.0 and nr > 0.0 and i + 4 <= len(self._z):
+            # the four draws of the block at once (the same numbers as four _normal calls)
+            z0, z1, z2, z3 = self._z[i : i + 4]
+            self._zi = i + 4
+            slot.pitch_rad = slot.pitch_rad + bias + n * z0
+            slot.roll_rad = slot.roll_rad + bias + n * z1
+            slot.pitch_rate_radps += nr * z2
+            slot.roll_rate_radps += nr * z3
+        else:
+            # (truth + bias) + noise, in this order: the sums are bit-for-bit those of before
+            slot.pitch_rad = slot.pitch_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
+            slot.roll_rad = slot.roll_rad + bias + (n * self._normal() if n > 0.0 else 0.0)
+            slot.pitch_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
+            slot.roll_rate_radps += nr * self._normal() if nr > 0.0 else 0.0
         ny, nyr = self._yaw_noise, self._yaw_rate_noise
         if ny > 0.0:
             slot.yaw_rad = wrap_angle(slot.yaw_rad + ny * self._normal_yaw())

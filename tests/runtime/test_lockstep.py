@@ -158,3 +158,35 @@ def test_lockstep_with_the_simulator_on_another_thread_is_identical(
     b, _ = load_telemetry(ext.run_dir / "telemetry.npz")
     for name in a:
         assert a[name].tobytes() == b[name].tobytes(), name
+
+
+@pytest.mark.parametrize("faults", [(), ("drop@0.5:rate=0.05", "corrupt@0.8:node=imu,rate=0.2")])
+def test_lockstep_transport_changes_nothing(
+    hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, faults: tuple[str, ...]
+) -> None:
+    """The in-process lockstep run's transport (shared read-only frames, docs/DESIGN.md §5.8)
+    against python-can's virtual bus (our InProcessBus copies): the same telemetry, the
+    same can.log frames in the same order, the same simulator statistics."""
+    from ballbot_rt.app import session as session_mod
+    from ballbot_rt.protocol.inproc import LockstepBus
+
+    fast = session(hw, tmp_path / "fast", balance_duration_s=1.5, faults=faults)
+    assert isinstance(fast.robot.bus, LockstepBus)
+    real_open_bus = session_mod.open_bus
+    monkeypatch.setattr(
+        session_mod, "open_bus", lambda *a, lockstep=False, **kw: real_open_bus(*a, **kw)
+    )
+    slow = session(hw, tmp_path / "slow", balance_duration_s=1.5, faults=faults)
+    assert not isinstance(slow.robot.bus, LockstepBus)
+    a, _ = load_telemetry(fast.run_dir / "telemetry.npz")
+    b, _ = load_telemetry(slow.run_dir / "telemetry.npz")
+    assert a.keys() == b.keys()
+    for name in a:
+        assert a[name].tobytes() == b[name].tobytes(), name
+
+    def frames(res: SessionResult) -> list[str]:  # "ID#DATA R", without time and channel
+        return [ln.split(" ", 2)[2] for ln in (res.run_dir / "can.log").read_text().splitlines()]
+
+    assert frames(fast) == frames(slow) and len(frames(fast)) > 1000
+    assert fast.summary["sim_truth"]["stats"] == slow.summary["sim_truth"]["stats"]
+    assert fast.summary["frames"] == slow.summary["frames"]

@@ -14,6 +14,7 @@ is comparable between runs on a loaded machine; ``--repo`` measures another chec
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 import time
 from pathlib import Path
@@ -43,8 +44,12 @@ def main() -> int:
     per_cycle_us = []
     for rep in range(args.repeat):
         channel = f"bench-cycle-{rep}"
-        bus = open_bus(cfg.can, interface="virtual", channel=channel, receive_own_messages=False)
-        robot_bus = open_bus(cfg.can, interface="virtual", channel=channel)
+        # the lockstep transport of `run --sim --lockstep` (docs/DESIGN.md §5.8), where it exists
+        kw = {"lockstep": True} if "lockstep" in inspect.signature(open_bus).parameters else {}
+        bus = open_bus(
+            cfg.can, interface="virtual", channel=channel, receive_own_messages=False, **kw
+        )
+        robot_bus = open_bus(cfg.can, interface="virtual", channel=channel, **kw)
         robot = SimulatedRobot(robot_bus, cfg, lockstep=True, codec=codec)
         spec = RunSpec(plan=plan, lockstep=True)
         sim_cpu_s = [0.0]

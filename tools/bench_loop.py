@@ -12,9 +12,9 @@
    ``time.sleep(period)`` loop, same thread, same priority, same dummy work per cycle,
    back to back in this run. For the naive loop also the drift from the ideal schedule.
 3. Lockstep real-time factor of ``run --plan plans/1m_diag.npz --sim --lockstep`` (target
-   ≥ 20×), with the share of wall time spent in the in-process bus's ``send``
-   (``ballbot_rt.protocol.inproc.InProcessBus``, python-can's virtual bus without its
-   per-receiver deepcopy).
+   ≥ 50×, issue 13; run.mcap and can.log written as by the CLI), with the share of wall
+   time spent in the lockstep bus's ``send`` (``ballbot_rt.protocol.inproc.LockstepBus``:
+   one shared read-only frame per send, docs/DESIGN.md §5.8).
 4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
 5. SYNC → command time p50/p99 (collect + compute: SYNC sent → both commands sent) at
    500 Hz, the time by which a real drive's command lags the samples it was computed
@@ -128,12 +128,12 @@ def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str
 
 
 def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
-    from ballbot_rt.protocol.inproc import InProcessBus
+    from ballbot_rt.protocol.inproc import LockstepBus
 
     cfg = load_config()
     plan = load_plan(REPO / "plans" / "1m_diag.npz", rate_hz=cfg.control.rate_hz)
     spent = [0.0, 0]
-    orig = InProcessBus.send
+    orig = LockstepBus.send
     perf = time.perf_counter
 
     def timed_send(self, msg, timeout=None):  # type: ignore[no-untyped-def]
@@ -144,7 +144,7 @@ def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
             spent[0] += perf() - t
             spent[1] += 1
 
-    InProcessBus.send = timed_send  # type: ignore[method-assign]  # measurement only
+    LockstepBus.send = timed_send  # type: ignore[method-assign]  # measurement only
     try:
         res = run_session(
             SessionOptions(
@@ -157,7 +157,7 @@ def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
             )
         )
     finally:
-        InProcessBus.send = orig  # type: ignore[method-assign]
+        LockstepBus.send = orig  # type: ignore[method-assign]
     wall = res.result.wall_s
     sim_s = res.result.cycles * cfg.control.period_s
     return sim_s / wall, spent[0] / wall, wall / res.result.cycles * 1e6, spent[1]
@@ -226,9 +226,10 @@ def main() -> int:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print("\n## lockstep 1m_diag (controller + simulator + CAN logger, one process)")
         rtf, bus_share, us_per_cycle, sends = lockstep_rtf(log_dir)
-        print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; target ≥ 20×)")
-        print(f"   in-process bus send: {100 * bus_share:4.1f} % of the wall time "
-              f"({sends} sends, one frame copy per receiving handle)")  # fmt: skip
+        print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; "
+              f"target ≥ 50×, issue 13)")  # fmt: skip
+        print(f"   lockstep bus send: {100 * bus_share:4.1f} % of the wall time "
+              f"({sends} sends, one shared read-only frame each)")  # fmt: skip
         sync_to_command(args.seconds, rt, log_dir)
     cfg = load_config()
     bl = bus_load(Codec.from_config(cfg), cfg)

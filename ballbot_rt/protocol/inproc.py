@@ -130,24 +130,24 @@ class LockstepBus(_virtual.VirtualBus):
             self.channel[idx] = fast
             self.queue = fast  # type: ignore[assignment]
         self._popleft = fast.popleft
+        # Own messages back, or the sender's timestamps kept: python-can's per-receiver copies.
+        self._copies_only = bool(self.receive_own_messages or self.preserve_timestamps)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """python-can ``send``: one shared :class:`Frame` (other handles: a copy each)."""
-        if not self._open:
-            self._check_if_open()
-        own = self.queue
-        channel = self.channel
         if (
             msg.is_extended_id
             or msg.is_remote_frame
             or msg.is_error_frame
             or msg.is_fd
-            or self.receive_own_messages
-            or self.preserve_timestamps
+            or self._copies_only
+            or not self._open
         ):
-            return InProcessBus.send(self, msg, timeout)  # type: ignore[arg-type]
+            InProcessBus.send(self, msg, timeout)  # type: ignore[arg-type]  # raises if closed
+            return
         frame = Frame(time.time(), msg.arbitration_id, bytes(msg.data), self.channel_id)
-        for bus_queue in channel:
+        own = self.queue
+        for bus_queue in self.channel:
             if bus_queue is own:
                 continue
             if type(bus_queue) is _FrameQueue:

@@ -188,6 +188,7 @@ class CandumpWriter:
         self._write = self._pc.file.write
         self._chan_key: Any = None  # the last frame's channel object and its text
         self._chan_text = ""
+        self._heads: dict[int, str] = {}  # CAN id → ") CHANNEL ID#" for that channel text
 
     def _channel_text(self, channel: Any) -> str:
         """The channel word python-can writes for ``channel`` (None: the writer's)."""
@@ -201,7 +202,8 @@ class CandumpWriter:
         pc = self._pc
         lines: list[str] = []
         last = pc.last_timestamp
-        chan_key, chan_text = self._chan_key, self._chan_text
+        chan_key = self._chan_key
+        heads = self._heads
         rx_eol, tx_eol = " R\n", " T\n"
         for msg in msgs:
             if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
@@ -218,12 +220,17 @@ class CandumpWriter:
                 ts = last
             ch = msg.channel
             if ch is not chan_key or chan_key is None:
-                chan_key, chan_text = ch, self._channel_text(ch)
-            lines.append(
-                f"({ts:f}) {chan_text} {msg.arbitration_id:03X}#{msg.data.hex().upper()}"
-                f"{rx_eol if msg.is_rx else tx_eol}"
-            )
-        self._chan_key, self._chan_text = chan_key, chan_text
+                text = self._channel_text(ch)
+                if text != self._chan_text:
+                    self._chan_text = text
+                    heads.clear()
+                chan_key = ch
+            fid = msg.arbitration_id
+            head = heads.get(fid)
+            if head is None:  # formatting the id and channel once per id: half the cost
+                head = heads[fid] = f") {self._chan_text} {fid:03X}#"
+            lines.append(f"({ts:f}{head}{msg.data.hex().upper()}{rx_eol if msg.is_rx else tx_eol}")
+        self._chan_key = chan_key
         if lines:
             self._write("".join(lines))
 

@@ -68,23 +68,18 @@ class InProcessBus(_virtual.VirtualBus):
 
 
 class Frame(can.Message):
-    """A received classic data frame shared by every lockstep receiver: read-only.
+    """A received classic data frame, one object shared by every lockstep receiver.
 
-    A :class:`can.Message` (isinstance holds, every attribute reads as usual) whose fixed
-    flags are class constants — a standard 11-bit id, not remote, not an error frame, not
-    FD, received (``is_rx`` True) — so a send builds one object with four fields, and its
-    ``data`` is ``bytes``: no receiver can change what another one reads.
+    A :class:`can.Message` (isinstance holds, every attribute reads as usual): a standard
+    11-bit id, not remote, not an error frame, not FD, received (``is_rx`` True), built
+    without python-can's constructor and its checks. Its ``data`` is ``bytes``, so no
+    receiver can change what another one reads; receivers must not assign its attributes
+    (none does: the controller, the simulator and the CAN logger only read frames). The
+    flags are set per frame, not class constants: a slot reads ≈ 5× faster than a class
+    attribute that shadows one, and each frame's flags are read by three receivers.
     """
 
     __slots__ = ()
-    # Class constants shadow can.Message's slots: they read as usual and cannot be set.
-    is_extended_id = False
-    is_remote_frame = False
-    is_error_frame = False
-    is_fd = False
-    is_rx = True
-    bitrate_switch = False
-    error_state_indicator = False
 
     def __init__(self, timestamp: float, arbitration_id: int, data: bytes, channel: Any) -> None:
         self.timestamp = timestamp
@@ -92,6 +87,13 @@ class Frame(can.Message):
         self.data = data
         self.dlc = len(data)
         self.channel = channel
+        self.is_extended_id = False
+        self.is_remote_frame = False
+        self.is_error_frame = False
+        self.is_fd = False
+        self.is_rx = True
+        self.bitrate_switch = False
+        self.error_state_indicator = False
 
 
 class _FrameQueue(collections.deque):  # type: ignore[type-arg]

@@ -88,8 +88,6 @@ def test_lockstep_receivers_share_one_immutable_frame(hw: HwConfig, virtual_chan
         assert (a.arbitration_id, a.dlc, a.channel) == (0x181, 2, virtual_channel)
         assert a.is_rx and not (a.is_extended_id or a.is_remote_frame or a.is_error_frame)
         assert not (a.is_fd or a.bitrate_switch or a.error_state_indicator)
-        with pytest.raises(AttributeError):
-            a.is_rx = False  # the flags are class constants
         assert tx.recv(0.0) is None  # no own messages
         assert rx1.recv(0.0) is None and rx2.recv(0.0) is None
     finally:

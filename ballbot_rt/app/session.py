@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import gc
 import itertools
 import logging
 import math
@@ -508,11 +509,19 @@ def run_session(opts: SessionOptions) -> SessionResult:
             for s in steps:
                 if not s.ok and "not requested" not in s.detail:
                     log.warning("real-time set-up: %s %s", s.name, s.detail)
+        # Lockstep: the start-up heap (config, DBC, plan, numpy …) moved out of the cyclic
+        # gc's sight, so its collections scan only what the run allocates (≈ 5 % of a
+        # lockstep cycle, docs/DESIGN.md §5.8). The RT set-up freezes and disables it itself.
+        gc_freeze = spec.lockstep and gc.isenabled()
         try:
             if sim_clock is not None:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)
+            if gc_freeze:
+                gc.freeze()
             result = loop.run()
         finally:
+            if gc_freeze:
+                gc.unfreeze()
             if loop_time is not None:
                 loop_time.leave()  # the simulator's time no longer waits for the loop
             rtsetup.restore(steps)

@@ -14,7 +14,7 @@
 3. Lockstep real-time factor of ``run --plan plans/1m_diag.npz --sim --lockstep`` (target
    ≥ 50×, issue 13; run.mcap and can.log written as by the CLI), with the share of wall
    time spent in the lockstep bus's ``send`` (``ballbot_rt.protocol.inproc.LockstepBus``:
-   one shared read-only frame per send, docs/DESIGN.md §5.8).
+   one shared frame per send, docs/DESIGN.md §5.8).
 4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
 5. SYNC → command time p50/p99 (collect + compute: SYNC sent → both commands sent) at
    500 Hz, the time by which a real drive's command lags the samples it was computed
@@ -229,7 +229,7 @@ def main() -> int:
         print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; "
               f"target ≥ 50×, issue 13)")  # fmt: skip
         print(f"   lockstep bus send: {100 * bus_share:4.1f} % of the wall time "
-              f"({sends} sends, one shared read-only frame each)")  # fmt: skip
+              f"({sends} sends, one shared frame each)")  # fmt: skip
         sync_to_command(args.seconds, rt, log_dir)
     cfg = load_config()
     bl = bus_load(Codec.from_config(cfg), cfg)

@@ -68,7 +68,7 @@ def open_bus(
     """Open the configured bus; keyword arguments override ``can_cfg``.
 
     ``lockstep`` (``virtual`` only): the in-process lockstep transport
-    (:class:`~.inproc.LockstepBus`, shared read-only frames, docs/DESIGN.md §5.8).
+    (:class:`~.inproc.LockstepBus`, one shared frame per send, docs/DESIGN.md §5.8).
 
     Raises :class:`BusError` when the interface is unsupported or the channel cannot be
     opened (missing, down, not a CAN device, no SocketCAN in the kernel).
@@ -112,7 +112,7 @@ def open_bus(
     try:
         if iface == "virtual":
             # python-can's virtual bus with a cheaper per-receiver copy (inproc.py); in
-            # lockstep one shared read-only frame for every receiver.
+            # lockstep one shared frame for every receiver.
             from .inproc import InProcessBus, LockstepBus
 
             if lockstep:

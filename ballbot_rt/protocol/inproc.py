@@ -116,7 +116,7 @@ class LockstepBus(_virtual.VirtualBus):
     Same channel registry as python-can's ``virtual`` bus (it interoperates with plain and
     :class:`InProcessBus` handles on the channel, which still get their own
     :class:`can.Message` copies), but a classic data frame reaches every lockstep handle as
-    one shared read-only :class:`Frame`, through a deque; ``recv`` skips python-can's
+    one shared :class:`Frame` (immutable ``bytes`` data), through a deque; ``recv`` skips python-can's
     generic receive loop (and its per-frame debug logging call). A lockstep run's handles
     are all read without waiting — the simulator answers inside ``poll``; a ``recv`` with
     a timeout on an empty queue sleeps in short slices until a frame or the timeout.
@@ -180,10 +180,10 @@ class LockstepBus(_virtual.VirtualBus):
         return self._recv_slow(timeout)
 
     def _recv_slow(self, timeout: float | None) -> can.Message | None:
-        self._check_if_open()
         q = self.queue
         end = None if timeout is None else time.monotonic() + timeout
         while True:
+            self._check_if_open()  # also when the handle is shut down while waiting
             while q:
                 msg = self._popleft()
                 if self._filters is None or self._matches_filters(msg):

@@ -509,18 +509,21 @@ def run_session(opts: SessionOptions) -> SessionResult:
             for s in steps:
                 if not s.ok and "not requested" not in s.detail:
                     log.warning("real-time set-up: %s %s", s.name, s.detail)
-        # Lockstep: the start-up heap (config, DBC, plan, numpy …) moved out of the cyclic
-        # gc's sight, so its collections scan only what the run allocates (≈ 5 % of a
-        # lockstep cycle, docs/DESIGN.md §5.8). The RT set-up freezes and disables it itself.
-        gc_freeze = spec.lockstep and gc.isenabled()
+        # Lockstep: the cyclic gc off for the loop, the start-up heap (config, DBC, plan,
+        # numpy …) frozen out of its sight, as the RT set-up does for a real-time loop
+        # (§5.6): its passes cost ≈ 5 % of a lockstep cycle (docs/DESIGN.md §5.8), and the
+        # loop makes no cyclic garbage. The RT set-up, when on, has done it already.
+        gc_off = spec.lockstep and gc.isenabled()
         try:
             if sim_clock is not None:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)
-            if gc_freeze:
+            if gc_off:
                 gc.freeze()
+                gc.disable()
             result = loop.run()
         finally:
-            if gc_freeze:
+            if gc_off:
+                gc.enable()
                 gc.unfreeze()
             if loop_time is not None:
                 loop_time.leave()  # the simulator's time no longer waits for the loop

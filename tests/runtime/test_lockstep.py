@@ -190,3 +190,26 @@ def test_lockstep_transport_changes_nothing(
     assert frames(fast) == frames(slow) and len(frames(fast)) > 1000
     assert fast.summary["sim_truth"]["stats"] == slow.summary["sim_truth"]["stats"]
     assert fast.summary["frames"] == slow.summary["frames"]
+
+
+def test_lockstep_loop_runs_without_the_cyclic_gc_and_restores_it(
+    hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """docs/DESIGN.md §5.8: gc frozen and off for the lockstep loop, as before afterwards."""
+    import gc
+
+    from ballbot_rt.runtime.loop import ControlLoop
+
+    seen: list[tuple[bool, int]] = []
+    run = ControlLoop.run
+
+    def spy(self: ControlLoop):  # type: ignore[no-untyped-def]
+        seen.append((gc.isenabled(), gc.get_freeze_count()))
+        return run(self)
+
+    monkeypatch.setattr(ControlLoop, "run", spy)
+    assert gc.isenabled()
+    res = session(hw, tmp_path, balance_duration_s=0.3)
+    assert res.exit_code == 0
+    assert seen[0][0] is False and seen[0][1] > 0
+    assert gc.isenabled() and gc.get_freeze_count() == 0

@@ -159,6 +159,8 @@ def test_client_messages_are_refused_and_change_nothing(hw: HwConfig, tmp_path: 
     statuses = []
     while len(statuses) < len(attempts) + 3:
         m = json.loads(ws.recv(timeout=10))
+        if m["op"] == "advertise":  # the channels once more: connected while they were set
+            continue
         assert m["op"] == "status"
         statuses.append(m)
     assert all(s["level"] == 2 and "read-only" in s["message"] for s in statuses)

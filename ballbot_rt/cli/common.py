@@ -107,6 +107,27 @@ def _raise_startup(signum: int, _frame: Any) -> None:
     raise StartupInterrupted(signal.Signals(signum).name, _phase[-1])
 
 
+def _unraisable_hook(previous: Callable[[Any], None]) -> Callable[[Any], None]:
+    """A start-up signal that landed in a callback Python cannot raise from (a weakref or
+    import-lock callback, a ``__del__``): Python would print "Exception ignored" and go on
+    starting. Deliver the signal again instead, from a timer thread (raised here it would land in
+    the same callback), so it stops the process at the next point that can raise (or
+    reaches the command's own handler, a controlled stop)."""
+
+    def hook(args: Any) -> None:
+        if isinstance(args.exc_value, StartupInterrupted):
+            signum = signal.Signals[args.exc_value.signame]
+            # a moment later, once this hook has returned; landing in another such
+            # callback comes back here and is delivered again
+            again = threading.Timer(0.005, os.kill, args=(os.getpid(), signum))
+            again.daemon = True
+            again.start()
+            return
+        previous(args)
+
+    return hook
+
+
 def _ignore(_signum: int, _frame: Any) -> None:
     """The run is over and being reported: a late signal changes nothing."""
 
@@ -189,6 +210,8 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
     """
     previous = _install(_raise_startup)
     previous_hook = threading.excepthook
+    previous_unraisable = sys.unraisablehook
+    sys.unraisablehook = _unraisable_hook(previous_unraisable)
     configure_logging()
     try:
         args = list(sys.argv[1:] if argv is None else argv)
@@ -219,6 +242,7 @@ def run_main(handler: Callable[[Sequence[str]], int], argv: Sequence[str] | None
         return EXIT_OK
     finally:
         threading.excepthook = previous_hook
+        sys.unraisablehook = previous_unraisable
         _restore(previous)
 
 

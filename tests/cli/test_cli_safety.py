@@ -297,6 +297,31 @@ def test_signal_in_the_first_moments_of_a_process(tmp_path: Path, sig, delay_s: 
     assert no_temp_files(tmp_path)
 
 
+def test_a_start_up_signal_inside_a_callback_still_stops_cleanly(capsys) -> None:
+    """A SIGTERM whose handler ran inside a ``__del__`` (or an import-lock callback) cannot
+    raise there: it is delivered again and stops start-up with the one line, no
+    "Exception ignored" traceback, and start-up does not go on."""
+    from ballbot_rt.cli.common import STARTUP_PHASE, StartupInterrupted, run_main
+
+    went_on: list[bool] = []
+
+    class Finalised:
+        def __del__(self) -> None:
+            raise StartupInterrupted("SIGTERM", STARTUP_PHASE)
+
+    def handler(_argv) -> int:
+        Finalised()  # collected at once: the exception is "unraisable"
+        for _ in range(1000):  # the re-delivered signal lands in here
+            time.sleep(0.001)
+        went_on.append(True)
+        return 5
+
+    assert run_main(handler, []) == 0
+    err = capsys.readouterr().err
+    assert err == f"stopped by SIGTERM {STARTUP_PHASE}\n"
+    assert not went_on
+
+
 def test_signal_while_checking_the_bus_says_so(capsys, monkeypatch) -> None:
     def listening(*_args, **_kwargs):
         os.kill(os.getpid(), signal.SIGINT)

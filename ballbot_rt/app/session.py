@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import gc
 import itertools
 import logging
 import math
@@ -370,12 +371,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
     # The controller never needs its own frames back (with them, socketcan could not tell
     # ours from another local process's: both arrive with is_rx False — see link.py).
+    # In-process lockstep: every handle on the lockstep transport (docs/DESIGN.md §5.8).
+    shared = opts.sim and spec.lockstep
     bus = open_bus(
         cfg.can,
         interface=interface,
         channel=channel,
         receive_own_messages=False,
         can_filters=filters,
+        lockstep=shared,
     )
     closers: list[Any] = [bus]
     robot = None
@@ -395,12 +399,12 @@ def run_session(opts: SessionOptions) -> SessionResult:
     tel = Telemetry(spec.capacity(cfg))
     link = ControllerLink(bus, codec, cfg, own_messages=False, profile=drive_profile)
     try:
-        log_bus = open_bus(cfg.can, interface=interface, channel=channel)
+        log_bus = open_bus(cfg.can, interface=interface, channel=channel, lockstep=shared)
         closers.append(log_bus)
         if opts.sim:
             from ..sim.nodes import SimulatedRobot
 
-            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel)
+            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel, lockstep=shared)
             closers.append(robot_bus)
             robot = SimulatedRobot(
                 robot_bus,
@@ -512,11 +516,22 @@ def run_session(opts: SessionOptions) -> SessionResult:
             for s in steps:
                 if not s.ok and "not requested" not in s.detail:
                     log.warning("real-time set-up: %s %s", s.name, s.detail)
+        # Lockstep: the cyclic gc off for the loop, the start-up heap (config, DBC, plan,
+        # numpy …) frozen out of its sight, as the RT set-up does for a real-time loop
+        # (§5.6): its passes cost ≈ 5 % of a lockstep cycle (docs/DESIGN.md §5.8), and the
+        # loop makes no cyclic garbage. The RT set-up, when on, has done it already.
+        gc_off = spec.lockstep and gc.isenabled()
         try:
             if sim_clock is not None:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)
+            if gc_off:
+                gc.freeze()
+                gc.disable()
             result = loop.run()
         finally:
+            if gc_off:
+                gc.enable()
+                gc.unfreeze()
             if loop_time is not None:
                 loop_time.leave()  # the simulator's time no longer waits for the loop
             rtsetup.restore(steps)

@@ -284,8 +284,8 @@ class CanLogger:
         self.frames = 0
         self.frames_lost = 0
         # run.mcap's recorder (docs/DESIGN.md §6.7) takes the frames from here: one
-        # TAP_RECORD appended per frame (a bytearray += is atomic under the GIL, so the
-        # recorder always sees whole records)
+        # TAP_RECORD per frame, appended a batch at a time (a bytearray += is atomic under
+        # the GIL, so the recorder always sees whole records)
         self._tap = tap
         self._stop = threading.Event()
         self._error: BaseException | None = None  # reading the bus failed

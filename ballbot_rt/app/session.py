@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import gc
 import itertools
 import logging
 import math
@@ -370,12 +371,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     filters = id_filters(wanted) if iface_eff == "socketcan" else None
     # The controller never needs its own frames back (with them, socketcan could not tell
     # ours from another local process's: both arrive with is_rx False — see link.py).
+    # In-process lockstep: every handle on the lockstep transport (docs/DESIGN.md §5.8).
+    shared = opts.sim and spec.lockstep
     bus = open_bus(
         cfg.can,
         interface=interface,
         channel=channel,
         receive_own_messages=False,
         can_filters=filters,
+        lockstep=shared,
     )
     closers: list[Any] = [bus]
     robot = None
@@ -395,12 +399,12 @@ def run_session(opts: SessionOptions) -> SessionResult:
     tel = Telemetry(spec.capacity(cfg))
     link = ControllerLink(bus, codec, cfg, own_messages=False, profile=drive_profile)
     try:
-        log_bus = open_bus(cfg.can, interface=interface, channel=channel)
+        log_bus = open_bus(cfg.can, interface=interface, channel=channel, lockstep=shared)
         closers.append(log_bus)
         if opts.sim:
             from ..sim.nodes import SimulatedRobot
 
-            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel)
+            robot_bus = open_bus(cfg.can, interface="virtual", channel=channel, lockstep=shared)
             closers.append(robot_bus)
             robot = SimulatedRobot(
                 robot_bus,
@@ -464,6 +468,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
                 r_ball_m=cfg.model.r_ball_m,
                 plan=spec.plan,
                 fault_text=lambda: str(loop_ref[0].sm.fault_reason) if loop_ref else "",
+                # lockstep: encoded and written by a child process, off this process's GIL
+                # (docs/DESIGN.md §6.7); in real time (and for the live view) on a thread
+                process=spec.lockstep and live is None,
             )
             if live is not None:
                 live.set_channels(recorder.channels)
@@ -509,11 +516,22 @@ def run_session(opts: SessionOptions) -> SessionResult:
             for s in steps:
                 if not s.ok and "not requested" not in s.detail:
                     log.warning("real-time set-up: %s %s", s.name, s.detail)
+        # Lockstep: the cyclic gc off for the loop, the start-up heap (config, DBC, plan,
+        # numpy …) frozen out of its sight, as the RT set-up does for a real-time loop
+        # (§5.6): its passes cost ≈ 5 % of a lockstep cycle (docs/DESIGN.md §5.8), and the
+        # loop makes no cyclic garbage. The RT set-up, when on, has done it already.
+        gc_off = spec.lockstep and gc.isenabled()
         try:
             if sim_clock is not None:
                 sim_clock.begin()  # host stalls count from here (not the set-up's)
+            if gc_off:
+                gc.freeze()
+                gc.disable()
             result = loop.run()
         finally:
+            if gc_off:
+                gc.enable()
+                gc.unfreeze()
             if loop_time is not None:
                 loop_time.leave()  # the simulator's time no longer waits for the loop
             rtsetup.restore(steps)
@@ -532,13 +550,17 @@ def run_session(opts: SessionOptions) -> SessionResult:
             except Exception as exc:  # the run's other files still get written
                 log_error = f"can.log not written ({_why(exc)}, {logger.frames_lost} frames lost)"
         if recorder is not None:  # after the CAN logger: its last frames come through its tap
-            try:
-                recorder.stop()
-            except Exception as exc:
-                mcap_error = f"{MCAP_NAME} not written ({_why(exc)})"
+            # a writer process (lockstep) finishes run.mcap while telemetry.npz is written;
+            # _stop_recorder() below waits for it (docs/DESIGN.md §6.7)
+            recorder.begin_stop()
+            if recorder.writer_pid is None:
+                mcap_error = _stop_recorder(recorder)
+                recorder = None
         if live is not None:
             live.stop()
     if run_dir is None:  # failed before anything was started: nothing to write
+        if recorder is not None:
+            _stop_recorder(recorder)
         _restore_handlers(old_handlers)
         for b in closers:
             with contextlib.suppress(Exception):
@@ -560,19 +582,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
     # A full disk must not turn a completed run into a crash: each record is written on
     # its own (atomically: a failed one leaves no temp file), what is missing is listed in
     # summary.json (if that fits) and the result, and the exit code says so.
-    lost = [e for e in (log_error, mcap_error) if e]
+    tel_error: str | None = None
     try:
-        summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
-        summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
-        summary["host_stalls"] = (
-            host_stalls_summary(sim_clock, opts.cfg) if sim_clock is not None else None
-        )
-        summary["can_log"] = log_error or "can.log"
-        summary["frames"]["logged"] = logger.frames if logger is not None else 0
-        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
-        summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
-        summary["live"] = live.stats() if live is not None else None
-        summary["live_dropped"] = live.dropped if live is not None else None
         arrays = tel.arrays()
         meta = {
             "schema": TELEMETRY_SCHEMA,
@@ -588,7 +599,22 @@ def run_session(opts: SessionOptions) -> SessionResult:
         try:
             write_telemetry(run_dir / "telemetry.npz", arrays, meta)
         except OSError as exc:
-            lost.append(f"telemetry.npz not written ({_why(exc)})")
+            tel_error = f"telemetry.npz not written ({_why(exc)})"
+        if recorder is not None:  # the writer process: run.mcap is complete (or not) now
+            mcap_error = _stop_recorder(recorder)
+            recorder = None
+        lost = [e for e in (log_error, mcap_error, tel_error) if e]
+        summary = build_summary(opts, result, tel, codec, link, steps, robot, channel)
+        summary["safety_profile"] = profile.record(opts.cfg) if profile is not None else None
+        summary["host_stalls"] = (
+            host_stalls_summary(sim_clock, opts.cfg) if sim_clock is not None else None
+        )
+        summary["can_log"] = log_error or "can.log"
+        summary["frames"]["logged"] = logger.frames if logger is not None else 0
+        summary["replay"] = replay_section(opts, iface_eff)  # what `ballbot-rt replay` needs
+        summary["mcap"] = (mcap_error or MCAP_NAME) if opts.mcap else None
+        summary["live"] = live.stats() if live is not None else None
+        summary["live_dropped"] = live.dropped if live is not None else None
         if lost:
             summary["records_incomplete"] = list(lost)
         try:
@@ -600,6 +626,8 @@ def run_session(opts: SessionOptions) -> SessionResult:
         except OSError as exc:
             lost.append(f"{CONFIG_FILE} not written ({_why(exc)})")
     finally:
+        if recorder is not None:  # failed above: the writer process does not outlive the run
+            _stop_recorder(recorder)
         # The loop's handlers (a stop request, harmless now) stay until the records are
         # written: a signal must not interrupt the write-up.
         _restore_handlers(old_handlers)
@@ -614,6 +642,15 @@ def run_session(opts: SessionOptions) -> SessionResult:
     res = SessionResult(run_dir, summary, result, code, robot=robot, telemetry=tel)
     res.extras["records_incomplete"] = lost
     return res
+
+
+def _stop_recorder(recorder: McapRecorder) -> str | None:
+    """Wait for run.mcap to be complete; what is missing if it could not be written."""
+    try:
+        recorder.stop()
+    except Exception as exc:
+        return f"{MCAP_NAME} not written ({_why(exc)})"
+    return None
 
 
 class _Stopper:

@@ -24,9 +24,7 @@ reverse: each event moves the ball a fraction of a millimetre that way) until th
 ``band_m`` from the station; then u* changes sign, and once the fall shows it has turned
 (|u| over half the trigger) the hold ramps over at ``ramp_nm_per_s``. Anything unusual — the plan moving, |u| over ``abort_radps``, the ball
 beyond ``exit_band_m``, a slip while holding, a push that does not break away at the pulse's
-limit — hands back to the continuous law (:mod:`.laws`), which runs every cycle underneath;
-it takes over again once the joint has stuck for ``enter_s`` with |u| below 3 × the trigger
-(a late fire) and the ball within ``exit_band_m``.
+limit — hands back to the continuous law (:mod:`.laws`), which runs every cycle underneath.
 
 The law keeps an estimate D̂ of the joint's friction (from ``breakaway_nm``; it survives
 hand-backs). Each brake measures it: sliding, θ̈ = a (|τ_brake| − D_c), so the brake's mean
@@ -36,7 +34,7 @@ the configured margin (``breakaway_nm`` − ``hold_nm``) for good. A push still 
 ``PUSH_STUCK_N`` cycles shows D_c > |h| + pulse: D̂ is raised to that, and the push goes on
 with a larger pulse (up to ``PULSE_MAX_FACTOR`` × ``pulse_nm``, then it hands back). Without
 these a joint 10 % weaker than the hold, or stronger than the push, chatters between
-take-over and hand-back or never takes over again.
+take-over and hand-back.
 
 Pure: plain floats and ints, no clock (dt = 1/rate_hz), no I/O, nothing allocated in ``step``.
 """
@@ -265,7 +263,7 @@ class QuietRest:
         elif mode == OFF and (
             at_rest
             and self.stuck_n >= self._enter_n
-            and abs(u) < self._late
+            and abs(u) < self._trigger
             and abs(pos_err_rad) < self._exit_band
             and abs(tau_law_nm) < self._hold + self._pulse
         ):

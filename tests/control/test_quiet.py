@@ -168,15 +168,20 @@ def _hand_backs(log: list) -> int:
 def test_a_joint_weaker_or_stronger_than_breakaway_nm_is_learned_not_chattered(
     hw: HwConfig, scale: float
 ) -> None:
-    """±10 % friction: the brakes measure D_c, a slipping hold is lowered, no chatter."""
+    """±10 % friction: the brakes measure D_c, a slipping hold is lowered for good, no chatter."""
     q, log, plant = run_quiet(_plant_friction(hw, scale), 5e-5, 30.0)
     d_c = scale * hw.model.d_coulomb_nm
     # D̂ has moved most of the way from breakaway_nm to D_c (the brake's measure ignores the
     # viscous term and the body's pull: within a few %).
     d0 = hw.control.quiet.breakaway_nm
     assert abs(q.breakaway_nm - d_c) < 0.5 * abs(d0 - d_c)
-    assert abs(q.hold_nm) < d_c  # the hold ends below the real break-away
+    # The hold the law uses from now on is below the real break-away.
+    assert min(hw.control.quiet.hold_nm, q.hold_cap_nm) < d_c
     assert _hand_backs(log) <= 2, "chatters between take-over and hand-back"
+    if q.mode == OFF:
+        # Handed back once after the slip; the continuous law (here: none, τ = 0) has it.
+        assert _hand_backs(log) == 1 and scale < 1.0
+        return
     assert abs(plant.phi) < 0.01
     pos_m = [abs(x) * hw.model.r_ball_m for _, _, x, _ in log]
     assert max(pos_m) <= 0.01

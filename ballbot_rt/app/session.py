@@ -57,6 +57,7 @@ from ..runtime.telemetry import (
     SUMMARY_SCHEMA,
     TELEMETRY_SCHEMA,
     CanLogger,
+    FramePreroll,
     Telemetry,
     column_docs,
     percentiles_us,
@@ -393,6 +394,9 @@ def run_session(opts: SessionOptions) -> SessionResult:
     try:
         log_bus = open_bus(cfg.can, interface=interface, channel=channel)
         closers.append(log_bus)
+        # Read from now on: the bring-up's frames belong in can.log (runtime/telemetry.py).
+        preroll = FramePreroll(log_bus)
+        closers.insert(closers.index(log_bus), preroll)  # stopped before its handle
         if opts.sim:
             from ..sim.nodes import SimulatedRobot
 
@@ -469,6 +473,7 @@ def run_session(opts: SessionOptions) -> SessionResult:
             run_dir / "can.log",
             chan_name,
             tap=recorder.frames if recorder is not None else None,
+            preroll=preroll,
         )
         clock: Any = None if spec.lockstep else (opts.clock or loop_time or MonotonicClock())
         polled = spec.lockstep or opts.clock is not None

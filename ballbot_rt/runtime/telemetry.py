@@ -7,6 +7,8 @@
 * :class:`CanLogger` — ``can.log`` in candump format (python-can's
   :class:`can.CanutilsLogWriter`), fed by a :class:`can.Notifier` thread reading a
   *second* bus handle on the same channel: the logging never runs on the loop thread.
+  :class:`FramePreroll` reads that handle from before the drives' bring-up until the
+  logger starts, so no start-up frame is lost to a full socket buffer.
 * :func:`write_run_dir` — ``telemetry.npz`` and ``summary.json``, each written atomically
   (temp file in the same directory, fsync, ``os.replace``).
 
@@ -172,6 +174,55 @@ def load_telemetry(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
 # --- CAN log ----------------------------------------------------------------------------
 
 
+class FramePreroll:
+    """Reads a bus handle into memory, on its own thread, until the CAN log's file exists.
+
+    The run dir is made only after the drives' non-cyclic bring-up (nothing is written
+    for a refused start), but that bring-up is a few hundred frames (CiA 402: ~140 SDO
+    frames per drive): left queued on a SocketCAN handle they overflow its receive buffer
+    (212992 bytes ≈ 277 frames by default) and the kernel drops the rest — the NMT start
+    and the first SYNCs were missing from ``can.log``. :class:`CanLogger` takes this
+    reader's frames first (``preroll=``). At most :attr:`MAX_FRAMES` are kept (the rest
+    are counted in ``frames_lost``).
+    """
+
+    MAX_FRAMES = 100_000
+    RECV_TIMEOUT_S = 0.02  # bounds stop()
+
+    def __init__(self, bus: Any) -> None:
+        self._bus = bus
+        self.frames: list[Any] = []
+        self.frames_lost = 0
+        self.error: BaseException | None = None  # reading the bus failed
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ballbot-canlog-pre", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        recv = self._bus.recv
+        try:
+            while not self._stop.is_set():
+                msg = recv(self.RECV_TIMEOUT_S)
+                if msg is None:
+                    continue
+                if len(self.frames) < self.MAX_FRAMES:
+                    self.frames.append(msg)
+                else:
+                    self.frames_lost += 1
+        except BaseException as exc:  # reported through CanLogger.stop()
+            self.error = exc
+
+    def stop(self) -> list[Any]:
+        """Stop reading (the handle keeps queueing for the logger); the frames read."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        return self.frames
+
+    def shutdown(self) -> None:
+        """Stop reading (a closer, for the paths that never start the logger)."""
+        self.stop()
+
+
 class CanLogger:
     """``can.log`` (candump format) from a second bus handle, on its own (non-RT) thread.
 
@@ -191,7 +242,13 @@ class CanLogger:
     BATCH_S = 0.05
 
     def __init__(
-        self, bus: Any, path: Path, channel_name: str, *, tap: list[Any] | None = None
+        self,
+        bus: Any,
+        path: Path,
+        channel_name: str,
+        *,
+        tap: list[Any] | None = None,
+        preroll: FramePreroll | None = None,
     ) -> None:
         import can
 
@@ -213,6 +270,12 @@ class CanLogger:
         self._stop = threading.Event()
         self._error: BaseException | None = None  # reading the bus failed
         self.write_error: OSError | None = None  # writing the file failed (e.g. ENOSPC)
+        if preroll is not None:  # what the handle received before the file existed, first
+            early = preroll.stop()
+            self.frames_lost += preroll.frames_lost
+            self._error = preroll.error
+            for msg in early:
+                self._write(msg)
         self._thread = threading.Thread(target=self._run, name="ballbot-canlog", daemon=True)
         self._thread.start()
 
@@ -224,20 +287,23 @@ class CanLogger:
     def _pump(self) -> None:
         """Write (or, after a write error, count as lost) every frame queued on the handle."""
         recv = self._bus.recv
-        tap = self._tap
         while (msg := recv(0.0)) is not None:
-            if tap is not None:
-                tap.append(msg)
-            if self.write_error is not None:
-                self.frames_lost += 1
-                continue
-            try:
-                self._writer.on_message_received(msg)
-                self.frames += 1
-            except OSError as exc:
-                self.write_error = exc
-                self.frames_lost += 1
-                self._discard()
+            self._write(msg)
+
+    def _write(self, msg: Any) -> None:
+        """One frame to the tap and the file (or, after a write error, counted as lost)."""
+        if self._tap is not None:
+            self._tap.append(msg)
+        if self.write_error is not None:
+            self.frames_lost += 1
+            return
+        try:
+            self._writer.on_message_received(msg)
+            self.frames += 1
+        except OSError as exc:
+            self.write_error = exc
+            self.frames_lost += 1
+            self._discard()
 
     def _discard(self) -> None:
         """Close the writer whatever state its file is in and remove the temp file."""

@@ -27,12 +27,9 @@ from ballbot_rt.config import HwConfig, load_config
 from ballbot_rt.planner.planfile import save_plan
 from ballbot_rt.protocol import cia402 as co
 
-from ..vcan_support import REPO, VCAN, CliProcess, cli_processes
+from ..vcan_support import REPO, VCAN, VCAN_MARKS, CliProcess, cli_processes
 
-# Not yet in CI's VM stage: under the emulated VM (tools/vcan-vm, TCG) the simulated
-# CiA 402 drive processes answer too slowly for these timings and the tests fail there
-# (2026-12-15); they pass with the simulator on a thread over a virtual bus. Issue 11 open.
-pytestmark = [pytest.mark.skip(reason="CiA 402 vcan: fails under the emulated VM (issue 11 open)")]
+pytestmark = VCAN_MARKS
 
 CIA_YAML = REPO / "hw_config" / "cia402.yaml"
 GOAL_XY = (0.1, 0.1)
@@ -57,8 +54,35 @@ def plan_path(cfg: HwConfig, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _bus_args() -> list[str]:
-    return ["--hw", str(CIA_YAML), "--interface", "socketcan", "--channel", VCAN]
+def _bus_args(yaml: Path = CIA_YAML) -> list[str]:
+    return ["--hw", str(yaml), "--interface", "socketcan", "--channel", VCAN]
+
+
+#: hw_config/cia402.yaml's values → the real-time-drives test's (see _slow_host_yaml)
+SLOW_HOST = {
+    "heartbeat_period_s: 0.1\n": "heartbeat_period_s: 0.01\n",
+    "heartbeat_consumer_ms: 250 ": "heartbeat_consumer_ms: 10000 ",
+}
+
+
+def _slow_host_yaml(tmp_path: Path) -> Path:
+    """cia402.yaml for a lockstep controller against real-time drives on a slow host.
+
+    The controller's heartbeat goes out every ``can.heartbeat_period_s`` of *controller*
+    time (every 50 cycles at 0.1 s), the drives' heartbeat consumers count *wall* time:
+    under tools/vcan-vm a lockstep cycle takes 10–800 ms of wall time, so 50 cycles are
+    seconds and the drives' 250 ms consumer would fault them before the controller arms.
+    Here the heartbeat goes every 5 cycles and the consumer waits 10 s; the robot's
+    values stay in hw_config/cia402.yaml (docs/DESIGN.md §9.2).
+    """
+    text = CIA_YAML.read_text()
+    for old, new in SLOW_HOST.items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    p = tmp_path / "cia402_slow_host.yaml"
+    p.write_text(text)
+    (tmp_path / "ballbot.dbc").write_bytes((REPO / "hw_config" / "ballbot.dbc").read_bytes())
+    return p
 
 
 def _start(procs: list[CliProcess], log_dir: Path, name: str, args: list[str]) -> CliProcess:
@@ -158,7 +182,10 @@ def test_killing_the_controller_faults_the_drives_by_their_heartbeat_consumer(
     tmp_path: Path,
 ) -> None:
     """The drives in real time (their heartbeat consumer on their own clock), the
-    controller killed while ARMED: each drive sends EMCY 0x8130 (heartbeat error)."""
+    controller killed while ARMED: each drive sends EMCY 0x8130 (heartbeat error).
+
+    With the slow-host heartbeat settings (:func:`_slow_host_yaml`): the EMCY comes 10 s
+    after the kill."""
     cfg = load_config(CIA_YAML)
     nodes = [a.node_id for a in cfg.drives.axes.values()]
     tpdo1 = {co.Cia402Ids.for_node(n).tpdo1: n for n in nodes}
@@ -170,13 +197,14 @@ def test_killing_the_controller_faults_the_drives_by_their_heartbeat_consumer(
     )
     try:
         with cli_processes(tmp_path) as procs:
-            sim = _start(procs, tmp_path, "sim", ["sim", *_bus_args()])
+            yaml = _slow_host_yaml(tmp_path)
+            sim = _start(procs, tmp_path, "sim", ["sim", *_bus_args(yaml)])
             sim.wait_for_output("running", START_TIMEOUT_S)
             ctl = _start(
                 procs,
                 tmp_path,
                 "controller",
-                ["balance", *_bus_args(), "--lockstep", "--duration", "600",
+                ["balance", *_bus_args(yaml), "--lockstep", "--duration", "600",
                  "--log-dir", str(tmp_path / "runs")],
             )  # fmt: skip
             armed: set[int] = set()

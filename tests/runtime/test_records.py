@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import json
+import time
 from pathlib import Path
 
 import can
@@ -20,7 +21,7 @@ from ballbot_rt.app import session as session_mod
 from ballbot_rt.config import HwConfig
 from ballbot_rt.errors import EXIT_RECORDS_INCOMPLETE
 from ballbot_rt.protocol.bus import open_bus
-from ballbot_rt.runtime.telemetry import CanLogger
+from ballbot_rt.runtime.telemetry import CanLogger, FramePreroll
 
 from .conftest import session
 
@@ -117,6 +118,38 @@ def test_can_logger_keeps_draining_after_a_write_error(hw, tmp_path, monkeypatch
         assert logger.frames == 5 and logger.frames_lost == 45
         assert bus.recv(0.0) is None  # the handle's queue was drained, not left to grow
         assert list(tmp_path.iterdir()) == []  # the temp file is gone, no can.log
+    finally:
+        bus.shutdown()
+        tx.shutdown()
+
+
+def test_can_logger_writes_the_frames_read_before_it_existed_first(
+    hw, tmp_path, monkeypatch
+) -> None:
+    """The pre-roll (the bring-up, before the run dir) comes first and complete; beyond
+    MAX_FRAMES it counts frames as lost instead of growing."""
+    channel = "records-preroll"
+    bus = open_bus(hw.can, interface="virtual", channel=channel)
+    tx = open_bus(hw.can, interface="virtual", channel=channel)
+    monkeypatch.setattr(FramePreroll, "MAX_FRAMES", 30)
+    try:
+        preroll = FramePreroll(bus)
+        for i in range(40):
+            tx.send(can.Message(arbitration_id=0x600 + i, data=b"\x40", is_extended_id=False))
+        for _ in range(2000):  # the reader thread takes them (bounded wait, no timing assert)
+            if len(preroll.frames) + preroll.frames_lost == 40:
+                break
+            time.sleep(0.005)
+        tap: list[can.Message] = []
+        logger = CanLogger(bus, tmp_path / "can.log", channel, tap=tap, preroll=preroll)
+        assert not preroll._thread.is_alive()
+        for i in range(5):
+            tx.send(can.Message(arbitration_id=0x080, data=bytes((i + 1,)), is_extended_id=False))
+        logger.stop()
+        ids = [int(line.split()[2].split("#")[0], 16) for line in (tmp_path / "can.log").open()]
+        assert ids == [0x600 + i for i in range(30)] + [0x080] * 5
+        assert [m.arbitration_id for m in tap] == ids
+        assert (logger.frames, logger.frames_lost) == (35, 10)
     finally:
         bus.shutdown()
         tx.shutdown()

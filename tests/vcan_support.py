@@ -56,23 +56,58 @@ VCAN_MARKS = [
 ]
 
 
+#: A gated ``ballbot-rt``: import first, then wait for the gate file, then run the command
+#: (argv: gate, comma-separated modules, the command's arguments). Bounded: exits 124 if
+#: the gate never opens.
+_GATED = """
+import importlib, pathlib, sys, time
+from ballbot_rt.cli import rt
+rt.build_parser()  # imports every subcommand module
+for name in filter(None, sys.argv[2].split(",")):
+    importlib.import_module(name)
+gate, end = pathlib.Path(sys.argv[1]), time.monotonic() + 1800.0
+while not gate.exists():
+    if time.monotonic() > end:
+        sys.exit(124)
+    time.sleep(0.05)
+sys.exit(rt.main(sys.argv[3:]))
+"""
+
+
 class CliProcess:
     """``ballbot-rt ARGS…`` as a child process, its stdout/stderr in files (no pipe fills).
 
     Under tools/vcan-vm a new Python process spends 10–60 s importing numpy/scipy/can:
     every wait here takes a generous timeout and never asserts on wall-clock time.
+    ``preload`` (module names) starts it *gated*: it imports them (and every subcommand)
+    at once, then waits for :meth:`open_gate` before running the command — so its
+    start-up overlaps with another process's (the CiA 402 controller must not start its
+    SDO bring-up before the simulated drives are on the bus).
     """
 
-    def __init__(self, name: str, args: Sequence[str], log_dir: Path) -> None:
+    def __init__(
+        self,
+        name: str,
+        args: Sequence[str],
+        log_dir: Path,
+        *,
+        preload: Sequence[str] | None = None,
+    ) -> None:
         self.name = name
         self.args = list(args)
         log_dir.mkdir(parents=True, exist_ok=True)
         self.stdout_path = log_dir / f"{name}.stdout"
         self.stderr_path = log_dir / f"{name}.stderr"
+        self.gate = log_dir / f"{name}.gate"
         env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+        if preload is None:
+            cmd = [sys.executable, "-m", "ballbot_rt.cli.rt", *self.args]
+        else:
+            self.gate.unlink(missing_ok=True)
+            cmd = [sys.executable, "-c", _GATED, str(self.gate), ",".join(preload), *self.args]
         with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "ballbot_rt.cli.rt", *self.args],
+                cmd,
                 cwd=REPO,
                 env=env,
                 stdin=subprocess.DEVNULL,
@@ -100,6 +135,10 @@ class CliProcess:
             if time.monotonic() > end:
                 raise AssertionError(f"{self.name}: no {text!r} on stdout within {timeout_s:g} s")
             time.sleep(0.2)
+
+    def open_gate(self) -> None:
+        """Let a gated process (``preload``) run its command."""
+        self.gate.touch()
 
     def wait(self, timeout_s: float) -> int:
         try:

@@ -6,8 +6,9 @@ separate processes on vcan — kernel filters, separate schedulers, the SDO conf
 as real transfers through the kernel, and a real ``can.log`` decoded with the PDO layout
 ``canopen`` reads from the EDS.
 
-The simulator is started first and the controller once it runs, so the controller's SDO
-bring-up finds the drives; both in lockstep, on the short 0.1 m diagonal.
+Both processes start at once (their imports take a minute each under tools/vcan-vm), the
+controller gated: it runs its command only once the simulator says it is running, so its
+SDO bring-up finds the drives; both in lockstep, on the short 0.1 m diagonal.
 """
 
 from __future__ import annotations
@@ -85,8 +86,29 @@ def _slow_host_yaml(tmp_path: Path) -> Path:
     return p
 
 
-def _start(procs: list[CliProcess], log_dir: Path, name: str, args: list[str]) -> CliProcess:
-    p = CliProcess(name, args, log_dir)
+#: What the controller imports (ballbot-rt run/balance on socketcan, cia402 profile): its
+#: gated start (CliProcess ``preload``) imports them while the simulator starts.
+CONTROLLER_PRELOAD = (
+    "numpy",
+    "cantools",
+    "canopen",
+    "can.interfaces.socketcan",
+    "ballbot_rt.app.session",
+    "ballbot_rt.app.robot",
+    "ballbot_rt.protocol.profiles.cia402",
+    "ballbot_rt.protocol.cia402_setup",
+    "ballbot_rt.runtime.recorder",
+)
+
+
+def _start(
+    procs: list[CliProcess],
+    log_dir: Path,
+    name: str,
+    args: list[str],
+    preload: tuple[str, ...] | None = None,
+) -> CliProcess:
+    p = CliProcess(name, args, log_dir, preload=preload)
     procs.append(p)
     return p
 
@@ -148,15 +170,17 @@ def test_controller_and_cia402_drives_reach_the_goal(
 ) -> None:
     with cli_processes(tmp_path) as procs:
         sim = _start(procs, tmp_path, "sim", ["sim", *_bus_args(), "--lockstep"])
-        sim.wait_for_output("running", START_TIMEOUT_S)
-        assert "drive profile cia402" in sim.stdout()
         ctl = _start(
             procs,
             tmp_path,
             "controller",
             ["run", *_bus_args(), "--lockstep", "--plan", str(plan_path),
              "--log-dir", str(tmp_path / "runs")],
+            CONTROLLER_PRELOAD,
         )  # fmt: skip
+        sim.wait_for_output("running", START_TIMEOUT_S)
+        assert "drive profile cia402" in sim.stdout()
+        ctl.open_gate()  # its SDO bring-up needs the drives on the bus
         rc = ctl.wait(RUN_TIMEOUT_S)
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(EXIT_TIMEOUT_S) == 0
@@ -199,14 +223,16 @@ def test_killing_the_controller_faults_the_drives_by_their_heartbeat_consumer(
         with cli_processes(tmp_path) as procs:
             yaml = _slow_host_yaml(tmp_path)
             sim = _start(procs, tmp_path, "sim", ["sim", *_bus_args(yaml)])
-            sim.wait_for_output("running", START_TIMEOUT_S)
             ctl = _start(
                 procs,
                 tmp_path,
                 "controller",
                 ["balance", *_bus_args(yaml), "--lockstep", "--duration", "600",
                  "--log-dir", str(tmp_path / "runs")],
+                CONTROLLER_PRELOAD,
             )  # fmt: skip
+            sim.wait_for_output("running", START_TIMEOUT_S)
+            ctl.open_gate()
             armed: set[int] = set()
             lost: set[int] = set()
             killed = False

@@ -87,8 +87,8 @@ def bus() -> Iterator[can.BusABC]:
     b.shutdown()
 
 
-def _children(tmp_path: Path, *reject: str) -> list[Child]:
-    kids = [Child(n, tmp_path, *reject) for n in NODES]  # both start (import) at once
+def _children(tmp_path: Path, *reject: str, nodes: tuple[int, ...] = NODES) -> list[Child]:
+    kids = [Child(n, tmp_path, *reject) for n in nodes]  # all start (import) at once
     for k in kids:
         k.wait_ready()
     return kids
@@ -190,7 +190,7 @@ def test_drive_processes_configure_enable_and_react_to_heartbeat_loss(
 
 
 def test_rejected_sdo_write_from_a_drive_process(bus: can.BusABC, tmp_path: Path) -> None:
-    kids = _children(tmp_path, "0x6060:0x06090030")
+    kids = _children(tmp_path, "0x6060:0x06090030", nodes=NODES[:1])  # the one configured
     try:
         with sdo_network(bus) as net, pytest.raises(DriveSetupError) as exc:
             configure_drive(

@@ -53,6 +53,10 @@ class Controller:
         self.k = 0  # next SYNC index
         self.frames: list[Frame] = []
         self.cpr = cfg.drive.encoder_counts_per_rev
+        self.init_unwrap()
+
+    def init_unwrap(self) -> None:
+        """Position unwrap state (also for subclasses with their own ``__init__``)."""
         # the drives' Position wraps at its field's width (docs/DESIGN.md §4.5): unwrapped here
         pos = next(s for s in self.codec["DRIVE_X_STATUS"].signals if s.name == "Position")
         self._pos_mod = 1 << pos.length_bits

@@ -41,6 +41,7 @@ class VcanController(Controller):
         self.k = 0
         self.frames = []
         self.cpr = cfg.drive.encoder_counts_per_rev
+        self.init_unwrap()
 
     def wait_answers(self, timeout_s: float = 2.0) -> list[Frame]:
         out: list[Frame] = []

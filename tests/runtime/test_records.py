@@ -21,7 +21,7 @@ from ballbot_rt.app import session as session_mod
 from ballbot_rt.config import HwConfig
 from ballbot_rt.errors import EXIT_RECORDS_INCOMPLETE
 from ballbot_rt.protocol.bus import open_bus
-from ballbot_rt.runtime.telemetry import CandumpWriter, CanLogger, FramePreroll
+from ballbot_rt.runtime.telemetry import TAP_RECORD, CandumpWriter, CanLogger, FramePreroll
 
 from .conftest import session
 
@@ -146,7 +146,7 @@ def test_can_logger_writes_the_frames_read_before_it_existed_first(
             if len(preroll.frames) + preroll.frames_lost == 40:
                 break
             time.sleep(0.005)
-        tap: list[can.Message] = []
+        tap = bytearray()
         logger = CanLogger(bus, tmp_path / "can.log", channel, tap=tap, preroll=preroll)
         assert not preroll._thread.is_alive()
         for i in range(5):
@@ -154,7 +154,7 @@ def test_can_logger_writes_the_frames_read_before_it_existed_first(
         logger.stop()
         ids = [int(line.split()[2].split("#")[0], 16) for line in (tmp_path / "can.log").open()]
         assert ids == [0x600 + i for i in range(30)] + [0x080] * 5
-        assert [m.arbitration_id for m in tap] == ids
+        assert [rec[0] for rec in TAP_RECORD.iter_unpack(tap)] == ids
         assert (logger.frames, logger.frames_lost) == (35, 10)
     finally:
         bus.shutdown()

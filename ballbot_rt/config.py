@@ -634,7 +634,27 @@ def _cross_check(cfg: HwConfig) -> None:
     if cfg.drive.watchdog_s <= cfg.control.period_s:
         raise ConfigError(src, "drive.watchdog_s", "must exceed one control period")
     _ = cfg.command_delay_s  # a number in [0, period] or "cycle"
+    _check_quiet(cfg)
     _check_drives(cfg)
+
+
+def _check_quiet(cfg: HwConfig) -> None:
+    """``control.quiet``'s settings in the order the law needs them (docs/DESIGN.md §3.5)."""
+    q = cfg.control.quiet
+    if not q.enabled:
+        return
+    key = "control.quiet"
+    for low, high in (
+        ("hold_nm", "breakaway_nm"),  # the hold must not break the joint away
+        ("reset_radps", "trigger_radps"),  # a push leaves |u| below the trigger
+        ("reverse_radps", "trigger_radps"),
+        ("trigger_radps", "abort_radps"),
+        ("band_m", "exit_band_m"),  # the walk back starts inside the take-over band
+    ):
+        if getattr(q, low) >= getattr(q, high):
+            raise ConfigError(cfg.source, f"{key}.{low}", f"must be below {key}.{high}")
+    if q.brake_nm > q.hold_nm:  # the brake is hold − brake_nm, not a reversal
+        raise ConfigError(cfg.source, f"{key}.brake_nm", f"must not exceed {key}.hold_nm")
 
 
 def _check_drives(cfg: HwConfig) -> None:

@@ -159,6 +159,22 @@ CASES: dict[str, tuple[Callable[[str], str | bytes], str]] = {
         sub("arm_upright_deg: 2.0", "arm_upright_deg: 20.0"),
         "safety.arm_upright_deg",
     ),
+    "quiet hold that breaks the joint away": (
+        sub("hold_nm: 4.2 ", "hold_nm: 5.0 "),
+        "control.quiet.hold_nm",
+    ),
+    "quiet walk-back band beyond its exit band": (
+        sub("exit_band_m: 0.0045", "exit_band_m: 0.001"),
+        "control.quiet.band_m",
+    ),
+    "quiet brake larger than the hold": (
+        sub("brake_nm: 0.3 ", "brake_nm: 4.3 "),
+        "control.quiet.brake_nm",
+    ),
+    "quiet push reset above its trigger": (
+        sub("reset_radps: 2.5e-4", "reset_radps: 7.0e-4"),
+        "control.quiet.reset_radps",
+    ),
     "arm hold beyond arm timeout": (
         sub("arm_hold_s: 0.2", "arm_hold_s: 10.0"),
         "safety.arm_hold_s",

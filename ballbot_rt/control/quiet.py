@@ -45,6 +45,7 @@ import math
 from dataclasses import dataclass
 
 from ..config import HwConfig
+from ..model import mass_matrix
 
 __all__ = ["BRAKE", "HOLD", "OFF", "PUSH", "QuietParams", "QuietRest"]
 
@@ -88,13 +89,13 @@ class QuietParams:
         """From a validated HwConfig (``control.quiet`` and the model's Table I)."""
         m = cfg.model
         q = cfg.control.quiet
-        a, b, g = m.alpha, m.beta, m.gamma
-        j_phi = a + g + 2.0 * b  # M's φφ entry at φ = 0
-        det = a * j_phi - (a + b) ** 2
+        mm = mass_matrix(m, 0.0)  # Eq. 1's M at φ = 0
+        a, j_theta_phi, j_phi = float(mm[0, 0]), float(mm[0, 1]), float(mm[1, 1])
+        det = a * j_phi - j_theta_phi**2
         return cls(
             rate_hz=cfg.control.rate_hz if rate_hz is None else float(rate_hz),
             lambda_sq_per_s2=m.m_body_kg * m.g_mps2 * m.l_com_m / j_phi,
-            c_ratio=(a + b) / j_phi,
+            c_ratio=j_theta_phi / j_phi,
             accel_radps2_per_nm=j_phi / det,
             r_ball_m=m.r_ball_m,
             breakaway_nm=q.breakaway_nm,

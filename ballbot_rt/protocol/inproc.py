@@ -31,7 +31,7 @@ class InProcessBus(_virtual.VirtualBus):
         with _virtual.channels_lock:
             fast: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
             idx = next(i for i, q in enumerate(self.channel) if q is self.queue)
-            self.channel[idx] = fast
+            self.channel[idx] = fast  # type: ignore[call-overload]
             self.queue = fast  # type: ignore[assignment]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -84,7 +84,7 @@ class Frame(can.Message):
     def __init__(self, timestamp: float, arbitration_id: int, data: bytes, channel: Any) -> None:
         self.timestamp = timestamp
         self.arbitration_id = arbitration_id
-        self.data = data
+        self.data = data  # type: ignore[assignment]  # immutable on purpose
         self.dlc = len(data)
         self.channel = channel
         self.is_extended_id = False
@@ -129,7 +129,7 @@ class LockstepBus(_virtual.VirtualBus):
         with _virtual.channels_lock:
             fast = _FrameQueue()
             idx = next(i for i, q in enumerate(self.channel) if q is self.queue)
-            self.channel[idx] = fast
+            self.channel[idx] = fast  # type: ignore[call-overload]
             self.queue = fast  # type: ignore[assignment]
         self._popleft = fast.popleft
         # Own messages back, or the sender's timestamps kept: python-can's per-receiver copies.

@@ -45,7 +45,7 @@ allocations are python-can's per-frame objects and the decoded tuples.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -387,7 +387,7 @@ class ControllerLink:
         c = self.sync_counter
         self._put(self._msg_cmd, self._cmd.encode(c, self.node_id, current_x_a, current_y_a, en))
         if self._cmd_z is not None:
-            self._put(self._msg_cmd_z, self._cmd_z.encode(c, self.node_id, current_z_a, en))
+            self._put(self._msg_cmd_z, self._cmd_z.encode(c, self.node_id, current_z_a, en))  # type: ignore[arg-type]  # set with _cmd_z
 
     def send_heartbeat(self, node_state: int) -> None:
         """Send the controller's heartbeat with ``node_state`` (a NodeState value)."""
@@ -471,8 +471,10 @@ class ControllerLink:
         if kind == _K_PROFILE:
             self._profile_handle(expected, index, msg)
             return
+        # python-can types ``data`` as bytearray; a lockstep Frame's is bytes (not checked)
+        data: bytes | bytearray = cast(Any, msg).data
         try:
-            values = mc.decode(msg.data)
+            values = mc.decode(data)
         except Exception:  # wrong DLC: a frame we cannot read is a corrupt frame
             f.crc_errors += 1
             self.crc_errors_total += 1
@@ -483,7 +485,7 @@ class ControllerLink:
             # Implicit sender (§4.5): another node's frame fails our CRC. On an id only we
             # send, any node's valid frame is foreign — tried on the error path; elsewhere
             # a CRC that fits another node cannot be told from corruption: a CRC error.
-            who = mc.sender_of(msg.data, _ANY_NODE) if kind == _K_OWN else None
+            who = mc.sender_of(data, _ANY_NODE) if kind == _K_OWN else None
             if who is None:
                 f.crc_errors += 1
                 self.crc_errors_total += 1

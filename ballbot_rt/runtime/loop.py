@@ -41,6 +41,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -612,11 +613,17 @@ class ControlLoop:
 
     def _repeat_estop(self) -> None:
         """The cycle after the FAULT: the ESTOP once more (a lost frame must not matter)."""
-        self.link.send_estop(int(self.sm.fault_reason.reason.estop))
+        self.link.send_estop(self._estop_code())
         self._estop_repeat = False
 
+    def _estop_code(self) -> int:
+        """The ESTOP code of the FAULT's reason (only called in FAULT)."""
+        fault = self.sm.fault_reason
+        assert isinstance(fault, Fault)
+        return int(fault.reason.estop)
+
     def _announce_fault(self) -> None:
-        self.link.send_estop(int(self.sm.fault_reason.reason.estop))
+        self.link.send_estop(self._estop_code())
         self._estop_repeat = True
 
     def _linger_done(self) -> bool:
@@ -654,8 +661,8 @@ class ControlLoop:
             "current_cmd_x", "current_cmd_y", "drive_state_x", "drive_state_y", "yaw", "dyaw",
             "drive_state_yaw",
         )  # fmt: skip
-        self._col_cz = v["current_cmd_yaw"]
-        self._cols = tuple(v[n] for n in names)
+        self._col_cz: Any = v["current_cmd_yaw"]  # a memoryview of floats
+        self._cols: tuple[Any, ...] = tuple(v[n] for n in names)  # memoryviews of floats/ints
 
 
 def _node_state(sm: StateMachine) -> int:

@@ -46,7 +46,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -309,7 +309,7 @@ class SimulatedRobot:
         # run's summary judges tracking by it (``summary.json`` ``sim_truth``).
         self.truth_pos_m = np.zeros((max(0, int(truth_rows)), 2))
         self._truth_rows = self.truth_pos_m.shape[0]
-        self._truth_flat = memoryview(self.truth_pos_m.reshape(-1))  # row i: [2i], [2i + 1]
+        self._truth_flat: Any = memoryview(self.truth_pos_m.reshape(-1))  # type: ignore[arg-type]  # row i: [2i], [2i + 1]
         # fault bits → the status frame's fault signals (one tuple per bit pattern seen)
         self._fault_values: dict[int, tuple[int, ...]] = {0: fault_bits(0)}
 
@@ -374,16 +374,18 @@ class SimulatedRobot:
                 cia.handle(msg)
                 return
             if fid == self._sync_id:
-                self._on_cia_sync(msg.data)
+                self._on_cia_sync(cast(Any, msg).data)  # bytes or bytearray
                 return
+        # python-can types ``data`` as bytearray; a lockstep Frame's is bytes (not checked)
+        data: bytes | bytearray = cast(Any, msg).data
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.stats["foreign"] += 1
         elif fid == self._sync_id:
-            self._on_sync(msg.data)
+            self._on_sync(data)
         elif fid in self._cmd_axis:
-            self._on_command(*self._cmd_axis[fid], msg.data)
+            self._on_command(*self._cmd_axis[fid], data)
         elif fid == self._estop_id:
-            self._on_estop(msg.data)
+            self._on_estop(data)
         else:
             self.stats["foreign"] += 1  # our own answers (receive_own_messages), others
 
@@ -600,14 +602,16 @@ class SimulatedRobot:
     def _emit_hb(self, node: str, mc: MessageCodec, counter: int, sender: int, state: int) -> None:
         data = mc.encode(counter, sender, state)
         if self._has_faults and self._active[node]:
-            data = self._tx_faults(node, mc, data, cyclic=False)
-            if data is None:
+            out = self._tx_faults(node, mc, data, cyclic=False)
+            if out is None:
                 return
+            assert not isinstance(out, tuple)  # latency delays cyclic frames only
+            data = out
         self._send(mc, data)
 
     def _send(self, mc: MessageCodec, data: bytes) -> None:
         msg = self._tx[mc.name]
-        msg.data = data
+        msg.data = data  # type: ignore[assignment]  # bytes: python-can takes any buffer
         if self._keep_last:  # a stale fault will repeat the last frame before its T
             self._last_frame[mc.name] = data
         try:
@@ -782,7 +786,7 @@ class SimulatedRobot:
             self._delayed.sort(key=lambda e: e[0])
             return
         msg = self._tx[mc.name]
-        msg.data = out
+        msg.data = out  # type: ignore[assignment]  # bytes: python-can takes any buffer
         if not any(f.kind == "stale" and f.args["lag"] == 0 for f in active):
             self._last_frame[mc.name] = data
         self._transmit(msg)

@@ -1,0 +1,81 @@
+"""Build of ballbot_rt: the lockstep hot path compiled with mypyc (docs/DESIGN.md §5.8).
+
+The project's metadata lives in pyproject.toml; this file only adds the compiled modules.
+``BALLBOT_RT_PURE=1`` at install time builds none (pure Python). Every build writes
+``ballbot_rt/_build_info.py``: the SHA-256 of each compiled module's source, which
+``ballbot_rt/__init__.py`` checks before it lets an extension module shadow its ``.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from setuptools import setup
+
+HERE = Path(__file__).resolve().parent
+
+# The modules compiled by mypyc (paths below the repo root): the per-cycle path of a
+# lockstep run, controller then simulator. Chosen by cProfile of
+# ``ballbot-rt run --plan plans/1m_diag.npz --sim --lockstep`` and tools/bench_cycle.py.
+# Extend here (e.g. the generated codec module, once committed); a module in this list may
+# not be monkeypatched or subclassed from interpreted code (docs/DESIGN.md §5.8).
+COMPILED = [
+    # controller: the loop, the link's frame handling, safety, state machine, control laws
+    "ballbot_rt/runtime/loop.py",
+    "ballbot_rt/runtime/link.py",
+    "ballbot_rt/runtime/safety.py",
+    "ballbot_rt/runtime/states.py",
+    "ballbot_rt/control/laws.py",
+    "ballbot_rt/control/pid.py",
+    "ballbot_rt/control/quiet.py",
+    "ballbot_rt/protocol/e2e.py",
+    "ballbot_rt/protocol/crc.py",
+    # simulator: the planar plant (stick–slip sub-steps) and the simulated nodes
+    "ballbot_rt/sim/plant.py",
+    "ballbot_rt/sim/nodes.py",
+]
+
+# The shared library of the group: ballbot_rt/_native__mypyc.*.so (one per build).
+GROUP_NAME = "ballbot_rt._native"
+
+
+def _write_build_info(compiled: list[str]) -> None:
+    """``ballbot_rt/_build_info.py``: module name → SHA-256 of the source it was built from."""
+    lines = [
+        '"""Written by setup.py at build time (not in git): the mypyc-compiled modules."""',
+        "",
+        "# module → SHA-256 of the .py it was compiled from (ballbot_rt/__init__.py checks)",
+        "COMPILED: dict[str, str] = {",
+    ]
+    for rel in compiled:
+        mod = rel.removesuffix(".py").replace("/", ".")
+        digest = hashlib.sha256((HERE / rel).read_bytes()).hexdigest()
+        lines.append(f'    "{mod}": "{digest}",')
+    lines.append("}")
+    (HERE / "ballbot_rt" / "_build_info.py").write_text("\n".join(lines) + "\n")
+
+
+# setuptools commands that build extensions (metadata-only runs skip mypyc's seconds).
+BUILD_COMMANDS = {"build", "build_ext", "bdist_wheel", "editable_wheel", "install", "develop"}
+
+
+def _ext_modules() -> list[Any]:
+    """mypyc's extensions for COMPILED (none if pure or if only metadata is asked for)."""
+    if not BUILD_COMMANDS.intersection(sys.argv[1:]):
+        return []
+    if os.environ.get("BALLBOT_RT_PURE") == "1":
+        _write_build_info([])
+        return []
+    from mypyc.build import mypycify
+
+    _write_build_info(COMPILED)
+    # mypy checks only the compiled modules; what they import is read for its types.
+    flags = ["--ignore-missing-imports", "--follow-imports=silent"]
+    return mypycify([*flags, *COMPILED], opt_level="3", debug_level="0", group_name=GROUP_NAME)
+
+
+setup(ext_modules=_ext_modules())

@@ -2,13 +2,13 @@
 
 The project's metadata lives in pyproject.toml; this file only adds the compiled modules.
 ``BALLBOT_RT_PURE=1`` at install time builds none (pure Python). Every build writes
-``ballbot_rt/_build_info.py``: the SHA-256 of each compiled module's source, which
+``ballbot_rt/_build_info.py``: the length and CRC-32 of each compiled module's source, which
 ``ballbot_rt/__init__.py`` checks before it lets an extension module shadow its ``.py``.
 """
 
 from __future__ import annotations
 
-import hashlib
+import zlib
 import os
 import sys
 from pathlib import Path
@@ -44,16 +44,17 @@ GROUP_NAME = "ballbot_rt._native"
 
 
 def _write_build_info(compiled: list[str]) -> None:
-    """``ballbot_rt/_build_info.py``: module name → SHA-256 of the source it was built from."""
+    """``ballbot_rt/_build_info.py``: module name → length:CRC-32 of the source it was built from."""
     lines = [
         '"""Written by setup.py at build time (not in git): the mypyc-compiled modules."""',
         "",
-        "# module → SHA-256 of the .py it was compiled from (ballbot_rt/__init__.py checks)",
+        "# module → length:CRC-32 of the .py it was compiled from (ballbot_rt/__init__.py checks)",
         "COMPILED: dict[str, str] = {",
     ]
     for rel in compiled:
         mod = rel.removesuffix(".py").replace("/", ".")
-        digest = hashlib.sha256((HERE / rel).read_bytes()).hexdigest()
+        text = (HERE / rel).read_bytes()
+        digest = f"{len(text)}:{zlib.crc32(text):08x}"
         lines.append(f'    "{mod}": "{digest}",')
     lines.append("}")
     (HERE / "ballbot_rt" / "_build_info.py").write_text("\n".join(lines) + "\n")

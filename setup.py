@@ -8,9 +8,9 @@ The project's metadata lives in pyproject.toml; this file only adds the compiled
 
 from __future__ import annotations
 
-import zlib
 import os
 import sys
+import zlib
 from pathlib import Path
 from typing import Any
 

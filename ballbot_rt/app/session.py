@@ -715,7 +715,7 @@ def build_summary(
         "channel": channel or cfg.can.channel,
         "interface": "virtual" if opts.sim else (opts.interface or cfg.can.interface),
         "sim_faults": [f if isinstance(f, str) else f.origin for f in opts.sim_faults],
-        "stalls": [vars(s) for s in spec.stalls],
+        "stalls": [dataclasses.asdict(s) for s in spec.stalls],
         "seed": opts.seed if opts.seed is not None else cfg.sim.seed,
         "end": result.end_reason,
         "final_state": result.state.name,

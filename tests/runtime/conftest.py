@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from ballbot_rt.app import session as _session
 from ballbot_rt.app.session import SessionOptions, SessionResult, run_session
 from ballbot_rt.config import HwConfig
 from ballbot_rt.planner.planfile import Plan, load_plan
@@ -34,6 +36,48 @@ def tweak(cfg: HwConfig, **sections: dict[str, Any]) -> HwConfig:
         name: dataclasses.replace(getattr(cfg, name), **fields) for name, fields in sections.items()
     }
     return dataclasses.replace(cfg, **changes)
+
+
+class BusHook:
+    """The controller's bus handle with test hooks on ``send``/``recv`` (else the bus).
+
+    ``on_send(msg)`` / ``on_recv(link)`` run before each call; they may raise (a failing
+    bus, an injected bug). The controller's loop and link are compiled (setup.py), so a
+    test injects at the bus the link is given, not by patching their methods.
+    """
+
+    def __init__(self, bus: Any) -> None:
+        self._bus = bus
+        self.link: Any = None
+        self.on_send: Callable[[Any], None] | None = None
+        self.on_recv: Callable[[Any], None] | None = None
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        if self.on_send is not None:
+            self.on_send(msg)
+        self._bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> Any:
+        if self.on_recv is not None:
+            self.on_recv(self.link)
+        return self._bus.recv(timeout)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+
+def hook_controller_bus(monkeypatch: pytest.MonkeyPatch) -> BusHook:
+    """The next session's controller link gets its bus through a :class:`BusHook`."""
+    real = _session.ControllerLink
+    hook = BusHook(None)
+
+    def make_link(bus: Any, *args: Any, **kwargs: Any) -> Any:
+        hook._bus = bus
+        hook.link = real(hook, *args, **kwargs)
+        return hook.link
+
+    monkeypatch.setattr(_session, "ControllerLink", make_link)
+    return hook
 
 
 def session(

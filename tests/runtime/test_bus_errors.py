@@ -18,31 +18,23 @@ import numpy as np
 import pytest
 
 from ballbot_rt.config import HwConfig
-from ballbot_rt.runtime.link import ControllerLink
 from ballbot_rt.runtime.states import State
 
-from .conftest import session
+from .conftest import hook_controller_bus, session
 
 FAIL_AFTER_SENDS = 2000  # ≈ cycle 400 (≈ 5 frames per cycle): balancing by then
 
 
 def _failing_bus_run(hw: HwConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    real_init = ControllerLink.__init__
+    hook = hook_controller_bus(monkeypatch)
     sent = {"n": 0}
 
-    def init(self, bus, *args, **kwargs) -> None:
-        real_init(self, bus, *args, **kwargs)
-        real_send = self._send
+    def send(msg: can.Message) -> None:
+        sent["n"] += 1
+        if sent["n"] > FAIL_AFTER_SENDS:
+            raise can.CanError("transmit buffer full")
 
-        def send(msg, *a, **kw):
-            sent["n"] += 1
-            if sent["n"] > FAIL_AFTER_SENDS:
-                raise can.CanError("transmit buffer full")
-            return real_send(msg, *a, **kw)
-
-        self._send = send
-
-    monkeypatch.setattr(ControllerLink, "__init__", init)
+    hook.on_send = send
     return session(hw, tmp_path, balance_duration_s=2.0)
 
 

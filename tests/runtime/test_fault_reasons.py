@@ -21,12 +21,11 @@ from ballbot_rt.config import HwConfig
 from ballbot_rt.protocol.codec import Codec
 from ballbot_rt.protocol.constants import EstopReason, NodeState
 from ballbot_rt.runtime.clocks import SimulatedClock
-from ballbot_rt.runtime.link import ControllerLink
 from ballbot_rt.runtime.loop import Stall
 from ballbot_rt.runtime.reasons import Fault, FaultReason
 from ballbot_rt.sim import nodes as sim_nodes
 
-from .conftest import session, tweak
+from .conftest import hook_controller_bus, session, tweak
 
 T_INJECT_S = 1.0  # the robot is balancing by then (arming takes ≈ 0.2 s)
 ROGUE_SENDER = 9  # a node id no configured node has
@@ -85,36 +84,20 @@ def _estop_received(mp: pytest.MonkeyPatch, hw: HwConfig) -> dict[str, Any]:
 
 
 def _bus_error(mp: pytest.MonkeyPatch, hw: HwConfig) -> dict[str, Any]:
-    original = ControllerLink.drain
-
-    def drain(self: ControllerLink) -> None:
-        original(self)
-        if self._t >= T_INJECT_S:
+    def recv(link: Any) -> None:
+        if link._t >= T_INJECT_S:
             raise can.CanError("injected receive failure")
 
-    mp.setattr(ControllerLink, "drain", drain)
+    hook_controller_bus(mp).on_recv = recv
     return {}
 
 
 def _internal_error(mp: pytest.MonkeyPatch, hw: HwConfig) -> dict[str, Any]:
-    from ballbot_rt.control.laws import PlaneController
+    def recv(link: Any) -> None:  # a bug on the loop's path (not a CanError)
+        if link._t >= T_INJECT_S:
+            raise ZeroDivisionError("injected bug on the loop's path")
 
-    original = PlaneController.update
-
-    def update(self: Any, *args: Any) -> float:
-        if self_time[0] >= T_INJECT_S:
-            raise ZeroDivisionError("injected bug in the control law")
-        return original(self, *args)
-
-    self_time = [0.0]
-    drain = ControllerLink.drain
-
-    def timed_drain(self: ControllerLink) -> None:
-        self_time[0] = self._t
-        drain(self)
-
-    mp.setattr(ControllerLink, "drain", timed_drain)
-    mp.setattr(PlaneController, "update", update)
+    hook_controller_bus(mp).on_recv = recv
     return {"expect_raise": ZeroDivisionError}
 
 

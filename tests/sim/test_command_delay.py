@@ -7,6 +7,7 @@ must see it ``sim.command_delay_s`` later — not before — rounded to whole su
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import can
 import pytest
@@ -15,6 +16,22 @@ from ballbot_rt.config import HwConfig
 from ballbot_rt.sim.nodes import SimulatedRobot
 
 from .harness import Controller, quiet
+
+
+class _SpyPlant:
+    """The robot's plant (the nodes reach it through ``PlantBackend``), recording each
+    ``set_current`` as (plant sub-step, axis, current); everything else is the plant's."""
+
+    def __init__(self, plant: Any, applied: list[tuple[int, int, float]]) -> None:
+        self._plant = plant
+        self._applied = applied
+
+    def set_current(self, axis: int, current_a: float) -> None:
+        self._applied.append((self._plant.steps, axis, current_a))
+        self._plant.set_current(axis, current_a)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._plant, name)
 
 
 @pytest.fixture
@@ -29,13 +46,7 @@ def make(hw: HwConfig, virtual_channel: str, codec):
         buses.extend((ctl.bus, rbus))
         robot = SimulatedRobot(rbus, cfg, lockstep=True, codec=codec)
         applied: list[tuple[int, int, float]] = []  # (plant sub-step, axis, current)
-        set_current = robot.plant.set_current
-
-        def spy(axis: int, current_a: float) -> None:
-            applied.append((robot.plant.steps, axis, current_a))
-            set_current(axis, current_a)
-
-        robot.plant.set_current = spy  # type: ignore[method-assign]
+        robot.plant = _SpyPlant(robot.plant, applied)
         return ctl, robot, cfg, applied
 
     yield make_

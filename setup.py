@@ -34,6 +34,7 @@ COMPILED = [
     "ballbot_rt/control/quiet.py",
     "ballbot_rt/protocol/e2e.py",
     "ballbot_rt/protocol/crc.py",
+    "ballbot_rt/protocol/inproc.py",  # the lockstep bus (its classes stay Python classes)
     # simulator: the planar plant (stick–slip sub-steps) and the simulated nodes
     "ballbot_rt/sim/plant.py",
     "ballbot_rt/sim/nodes.py",

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Controller CPU time per lockstep cycle, the simulator's share subtracted. Not a test.
+"""Controller CPU time per lockstep cycle, the simulator's share subtracted (and printed). Not a test.
 
     .venv/bin/python tools/bench_cycle.py [--repeat N] [--repo DIR]
 
@@ -42,6 +42,7 @@ def main() -> int:
     )
     codec = Codec.from_config(cfg)
     per_cycle_us = []
+    sim_us = []
     for rep in range(args.repeat):
         channel = f"bench-cycle-{rep}"
         # the lockstep transport of `run --sim --lockstep` (docs/DESIGN.md §5.8), where it exists
@@ -65,11 +66,13 @@ def main() -> int:
         res = loop.run()
         cpu_s = time.thread_time() - t0 - sim_cpu_s[0]
         per_cycle_us.append(cpu_s / res.cycles * 1e6)
+        sim_us.append(sim_cpu_s[0] / res.cycles * 1e6)
         bus.shutdown()
         robot_bus.shutdown()
     print(
         f"{args.repo}: controller CPU per lockstep cycle (simulator excluded): "
-        f"min {min(per_cycle_us):.1f} µs; runs {', '.join(f'{v:.1f}' for v in per_cycle_us)}"
+        f"min {min(per_cycle_us):.1f} µs; runs {', '.join(f'{v:.1f}' for v in per_cycle_us)}\n"
+        f"  the simulator's poll (plant, nodes, their frames): min {min(sim_us):.1f} µs"
     )
     return 0
 

@@ -29,6 +29,7 @@ COMPILED = [
     "ballbot_rt/runtime/link.py",
     "ballbot_rt/runtime/safety.py",
     "ballbot_rt/runtime/states.py",
+    "ballbot_rt/runtime/telemetry.py",  # the columns, and can.log's candump writer
     "ballbot_rt/control/laws.py",
     "ballbot_rt/control/pid.py",
     "ballbot_rt/control/quiet.py",

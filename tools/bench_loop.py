@@ -12,9 +12,10 @@
    ``time.sleep(period)`` loop, same thread, same priority, same dummy work per cycle,
    back to back in this run. For the naive loop also the drift from the ideal schedule.
 3. Lockstep real-time factor of ``run --plan plans/1m_diag.npz --sim --lockstep`` (target
-   ≥ 50×, issue 13; run.mcap and can.log written as by the CLI), with the share of wall
-   time spent in the lockstep bus's ``send`` (``ballbot_rt.protocol.inproc.LockstepBus``:
-   one shared frame per send, docs/DESIGN.md §5.8).
+   ≥ 50×, issue 13; run.mcap and can.log written as by the CLI; the best of 3 runs), with
+   the share of wall time spent in the lockstep bus's ``send`` (a fourth run, timed;
+   ``ballbot_rt.protocol.inproc.LockstepBus``: one shared frame per send, docs/DESIGN.md
+   §5.8).
 4. Bus load per cycle from the DBC's DLCs (nominal and worst-case bit stuffing).
 5. SYNC → command time p50/p99 (collect + compute: SYNC sent → both commands sent) at
    500 Hz, the time by which a real drive's command lags the samples it was computed
@@ -37,6 +38,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from ballbot_rt import native_modules  # noqa: E402
 from ballbot_rt.app.session import SessionOptions, run_session  # noqa: E402
 from ballbot_rt.config import load_config  # noqa: E402
 from ballbot_rt.planner.planfile import load_plan  # noqa: E402
@@ -127,11 +129,30 @@ def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str
     }
 
 
-def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
+def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int]:
+    """(best real-time factor of ``runs`` runs, send's share of the wall time, µs per cycle of
+    the best run, sends). The share comes from one more run with ``LockstepBus.send`` timed:
+    the timing wrapper's own cost (a Python call around a compiled one, 6 a cycle) stays out
+    of the factor."""
     from ballbot_rt.protocol.inproc import LockstepBus
 
     cfg = load_config()
     plan = load_plan(REPO / "plans" / "1m_diag.npz", rate_hz=cfg.control.rate_hz)
+
+    def run() -> tuple[float, int]:
+        res = run_session(
+            SessionOptions(
+                cfg=cfg,
+                spec=RunSpec(plan=plan, lockstep=True),
+                plan_path="plans/1m_diag.npz",
+                sim=True,
+                log_dir=log_dir,
+                install_signal_handlers=False,
+            )
+        )
+        return res.result.wall_s, res.result.cycles
+
+    wall, cycles = min(run() for _ in range(max(1, runs)))
     spent = [0.0, 0]
     orig = LockstepBus.send
     perf = time.perf_counter
@@ -146,21 +167,11 @@ def lockstep_rtf(log_dir: Path) -> tuple[float, float, float, int]:
 
     LockstepBus.send = timed_send  # type: ignore[method-assign]  # measurement only
     try:
-        res = run_session(
-            SessionOptions(
-                cfg=cfg,
-                spec=RunSpec(plan=plan, lockstep=True),
-                plan_path="plans/1m_diag.npz",
-                sim=True,
-                log_dir=log_dir,
-                install_signal_handlers=False,
-            )
-        )
+        timed_wall, _ = run()
     finally:
         LockstepBus.send = orig  # type: ignore[method-assign]
-    wall = res.result.wall_s
-    sim_s = res.result.cycles * cfg.control.period_s
-    return sim_s / wall, spent[0] / wall, wall / res.result.cycles * 1e6, spent[1]
+    sim_s = cycles * cfg.control.period_s
+    return sim_s / wall, spent[0] / timed_wall, wall / cycles * 1e6, spent[1]
 
 
 def main() -> int:
@@ -227,8 +238,8 @@ def main() -> int:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print("\n## lockstep 1m_diag (controller + simulator + CAN logger, one process)")
         rtf, bus_share, us_per_cycle, sends = lockstep_rtf(log_dir)
-        print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; "
-              f"target ≥ 50×, issue 13)")  # fmt: skip
+        print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; best of 3; "
+              f"target ≥ 50×, issue 13; compiled modules: {len(native_modules())})")  # fmt: skip
         print(f"   lockstep bus send: {100 * bus_share:4.1f} % of the wall time "
               f"({sends} sends, one shared frame each)")  # fmt: skip
         sync_to_command(args.seconds, rt, log_dir)

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mypy_extensions import mypyc_attr
 
 from ..fileio import StagedFile, write_bytes_atomic
 from .states import State
@@ -121,7 +122,7 @@ class Telemetry:
         # Touch every page now (np.zeros may map lazily): no page faults inside the loop.
         for a in self._arrays.values():
             a.fill(0)
-        self.views: dict[str, memoryview] = {k: memoryview(v) for k, v in self._arrays.items()}
+        self.views: dict[str, memoryview] = {k: memoryview(v) for k, v in self._arrays.items()}  # type: ignore[arg-type]  # numpy arrays are buffers
 
     def column(self, name: str) -> np.ndarray:
         """The recorded part of one raw column (``phi_x``, ``t``, …)."""
@@ -151,7 +152,7 @@ def column_docs() -> dict[str, str]:
 def write_telemetry(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     """Write ``arrays`` and the JSON ``meta`` to one .npz, atomically."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays, meta=np.array(json.dumps(meta, sort_keys=True)))
+    np.savez(buf, **arrays, meta=np.array(json.dumps(meta, sort_keys=True)))  # type: ignore[arg-type]
     write_bytes_atomic(path, buf.getvalue())
 
 
@@ -185,6 +186,7 @@ def load_telemetry(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, A
 # --- CAN log ----------------------------------------------------------------------------
 
 
+@mypyc_attr(native_class=False)  # a Python class: tests patch its methods
 class FramePreroll:
     """Reads a bus handle into memory, on its own thread, until the CAN log's file exists.
 
@@ -234,6 +236,7 @@ class FramePreroll:
         self.stop()
 
 
+@mypyc_attr(native_class=False)  # a Python class: tests patch its methods
 class CandumpWriter:
     """``candump -L`` lines exactly as python-can's :class:`can.CanutilsLogWriter` writes
     them, a batch of frames at a time: one f-string per classic frame and one file write per
@@ -300,6 +303,7 @@ class CandumpWriter:
         self._pc.stop()
 
 
+@mypyc_attr(native_class=False)  # a Python class: tests patch its methods
 class CanLogger:
     """``can.log`` (candump format) from a second bus handle, on its own (non-RT) thread.
 

@@ -35,7 +35,6 @@ COMPILED = [
     "ballbot_rt/control/quiet.py",
     "ballbot_rt/protocol/e2e.py",
     "ballbot_rt/protocol/crc.py",
-    "ballbot_rt/protocol/inproc.py",  # the lockstep bus (its classes stay Python classes)
     # simulator: the planar plant (stick–slip sub-steps) and the simulated nodes
     "ballbot_rt/sim/plant.py",
     "ballbot_rt/sim/nodes.py",
@@ -76,8 +75,10 @@ def _ext_modules() -> list[Any]:
     from mypyc.build import mypycify
 
     _write_build_info(COMPILED)
-    # mypy checks only the compiled modules; what they import is read for its types.
-    flags = ["--ignore-missing-imports", "--follow-imports=silent"]
+    # mypy checks only the compiled modules; ballbot_rt's other modules are read for their
+    # types, installed packages (numpy, python-can) are not: the same C code whether built
+    # in pip's isolated build env or in a venv that has them.
+    flags = ["--ignore-missing-imports", "--follow-imports=silent", "--no-site-packages"]
     return mypycify([*flags, *COMPILED], opt_level="3", debug_level="0", group_name=GROUP_NAME)
 
 

@@ -16,14 +16,12 @@ from __future__ import annotations
 import collections
 import queue
 import time
-from typing import Any, cast
+from typing import Any
 
 import can
 from can.interfaces import virtual as _virtual
-from mypy_extensions import mypyc_attr
 
 
-@mypyc_attr(native_class=False)  # a python-can subclass: a Python class
 class InProcessBus(_virtual.VirtualBus):
     """python-can ``virtual`` bus with a cheap per-receiver copy and a lock-free queue."""
 
@@ -41,9 +39,7 @@ class InProcessBus(_virtual.VirtualBus):
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
         own = self.queue
-        data = bytes(
-            cast(Any, msg).data
-        )  # one immutable snapshot; each receiver gets a bytearray of it
+        data = bytes(msg.data)  # one immutable snapshot; each receiver gets a bytearray of it
         for bus_queue in self.channel:
             if bus_queue is own and not self.receive_own_messages:
                 continue
@@ -71,7 +67,6 @@ class InProcessBus(_virtual.VirtualBus):
 # --- lockstep: one shared, immutable frame per send ------------------------------------------
 
 
-@mypyc_attr(native_class=False)  # a python-can subclass: a Python class
 class Frame(can.Message):
     """A received classic data frame, one object shared by every lockstep receiver.
 
@@ -89,7 +84,7 @@ class Frame(can.Message):
     def __init__(self, timestamp: float, arbitration_id: int, data: bytes, channel: Any) -> None:
         self.timestamp = timestamp
         self.arbitration_id = arbitration_id
-        cast(Any, self).data = data  # bytes on purpose (python-can's type says bytearray)
+        self.data = data  # type: ignore[assignment]  # immutable on purpose
         self.dlc = len(data)
         self.channel = channel
         self.is_extended_id = False
@@ -101,7 +96,6 @@ class Frame(can.Message):
         self.error_state_indicator = False
 
 
-@mypyc_attr(native_class=False)  # a python-can subclass: a Python class
 class _FrameQueue(collections.deque):  # type: ignore[type-arg]
     """A lockstep handle's receive queue (one consumer: the handle's owner thread).
 
@@ -116,7 +110,6 @@ class _FrameQueue(collections.deque):  # type: ignore[type-arg]
         self.append(item)
 
 
-@mypyc_attr(native_class=False)  # a python-can subclass: a Python class
 class LockstepBus(_virtual.VirtualBus):
     """The in-process bus of a lockstep run (docs/DESIGN.md §5.8): frames are not copied.
 
@@ -154,7 +147,7 @@ class LockstepBus(_virtual.VirtualBus):
         ):
             InProcessBus.send(self, msg, timeout)  # type: ignore[arg-type]  # raises if closed
             return
-        frame = Frame(time.time(), msg.arbitration_id, bytes(cast(Any, msg).data), self.channel_id)
+        frame = Frame(time.time(), msg.arbitration_id, bytes(msg.data), self.channel_id)
         own = self.queue
         for bus_queue in self.channel:
             if bus_queue is own:
@@ -169,7 +162,7 @@ class LockstepBus(_virtual.VirtualBus):
                         is_extended_id=False,
                         channel=frame.channel,
                         dlc=frame.dlc,
-                        data=cast(Any, frame).data,  # bytes
+                        data=frame.data,
                         is_rx=True,
                         check=False,
                     ),

@@ -38,15 +38,18 @@ in the ``sender`` slot. A frame from another node fails the CRC whatever its pay
 """
 
 from __future__ import annotations
+import __future__
 
+import hashlib
 import keyword
+import logging
 import math
 import numbers
 import struct
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import can
 
@@ -61,6 +64,7 @@ if TYPE_CHECKING:
 # Header layout (docs/ARCHITECTURE.md): name → (start bit, length)
 _HEADER_LAYOUT = {"CRC": (0, 8), "Counter": (8, 4), "Sender": (12, 4)}
 _IMPLICIT_HEADER_BITS = 12  # CRC + Counter: where an implicit-sender payload may start
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,10 +105,7 @@ class SignalSpec:
 
 
 class MessageCodec:
-    """Encoder/decoder of one message; ``encode``/``decode`` are generated functions."""
-
-    encode: Callable[..., bytes]
-    decode: Callable[..., tuple[Any, ...]]  # (data) or, implicit sender, (data, sender)
+    """Encoder/decoder of one message; ``encode``/``decode`` are generated methods."""
 
     def __init__(
         self,
@@ -120,6 +121,7 @@ class MessageCodec:
         receivers: tuple[str, ...],
         comment: str | None,
         implicit_sender: bool = False,
+        impl: Callable[[MessageCodec], Any] | None = None,
     ) -> None:
         self.name = name
         self.frame_id = frame_id
@@ -136,7 +138,18 @@ class MessageCodec:
         # True: no Sender nibble on the wire; the sender's node id is folded into the CRC
         self.implicit_sender = implicit_sender
         self.sender_id: int | None = None  # implicit: the bound default sender (bind_sender)
-        self.encode, self.decode, self.source = _generate(self)
+        self.source = _generate(self)
+        self._load(impl)
+
+    def _load(self, impl: Callable[[MessageCodec], Any] | None) -> None:
+        """Use ``impl`` (``Msg_<name>`` of the generated module, maybe compiled), or the
+        class exec'd from :attr:`source` if None."""
+        self.generated = impl is not None
+        self._impl = (impl or _exec_class(self))(self)
+        self._impl.sender_id = self.sender_id
+        self.encode: Callable[..., bytes] = self._impl.encode
+        # decode(data) or, implicit sender, decode(data, sender)
+        self.decode: Callable[..., tuple[Any, ...]] = self._impl.decode
 
     def bind_sender(self, node_id: int) -> None:
         """Implicit sender: ``decode`` checks against ``node_id`` unless told otherwise."""
@@ -145,7 +158,7 @@ class MessageCodec:
         if not 0 <= node_id <= 15:
             raise ProtocolError(f"{self.name}: node id must be 0..15, got {node_id}")
         self.sender_id = node_id
-        self.encode, self.decode, self.source = _generate(self)
+        self._impl.sender_id = node_id  # the generated decode's default sender
 
     def _start(self, sender: int | None) -> int:
         """CRC register before payload byte 1 (the sender folded in when implicit)."""
@@ -303,6 +316,11 @@ class Codec:
     def __len__(self) -> int:
         return len(self.messages)
 
+    @property
+    def generated(self) -> bool:
+        """Every message uses the generated module's classes (not exec'd source)."""
+        return all(mc.generated for mc in self.messages)
+
     def bind_nodes(self, nodes: Mapping[str, int]) -> None:
         """Bind the node ids (``can.nodes``: name → id) of the implicit-sender messages'
         DBC senders: their ``decode`` then checks the CRC against that node by default."""
@@ -343,9 +361,12 @@ class Codec:
         path: str | Path,
         ids: Mapping[str, int] | None = None,
         nodes: Mapping[str, int] | None = None,
+        *,
+        generated: bool = True,
     ) -> Codec:
         """Load a DBC; ``ids`` (message name → CAN id) override the DBC's frame ids,
-        ``nodes`` (node name → id, ``can.nodes``) are bound (:meth:`bind_nodes`)."""
+        ``nodes`` (node name → id, ``can.nodes``) are bound (:meth:`bind_nodes`);
+        ``generated=False``: exec the codec even if the generated module matches the DBC."""
         p = Path(path)
         if not p.is_file():
             raise ProtocolError(f"{p}: DBC file not found")
@@ -354,13 +375,15 @@ class Codec:
         for name in ids or {}:
             if name not in names:
                 raise ProtocolError(f"{p}: ids: no message named {name!r}")
-        codec = cls._build(db, p, ids or {})
+        codec = cls._build(db, p, ids or {}, generated=generated)
         if nodes:
             codec.bind_nodes(nodes)
         return codec
 
     @classmethod
-    def _build(cls, db: Any, path: Path, ids: Mapping[str, int]) -> Codec:
+    def _build(
+        cls, db: Any, path: Path, ids: Mapping[str, int], *, generated: bool = True
+    ) -> Codec:
         for m in db.messages:
             if m.name in ids:
                 frame_id = ids[m.name]
@@ -375,7 +398,14 @@ class Codec:
                     f"{path}: {m.name} and {seen[m.frame_id]} share CAN id 0x{m.frame_id:03X}"
                 )
             seen[m.frame_id] = m.name
-        messages = tuple(_message_codec(path, m) for m in db.messages)
+        # the committed module's classes when it was generated from this very DBC
+        impls = _generated_classes(path) if generated else {}
+        messages = tuple(_message_codec(path, m, impls.get(m.name)) for m in db.messages)
+        if impls and _source_digest(messages) != impls["__source__"]:
+            # generated by another generator (not regenerated after a change): exec instead
+            _log.debug("%s is stale (run %s): exec'd codec", GENERATED_MODULE, REGENERATE)
+            for mc in messages:
+                mc._load(None)
         data_ids: dict[int, str] = {}
         for mc in messages:
             if mc.data_id in data_ids:
@@ -407,7 +437,9 @@ def _load_database(path: Path) -> Any:
     return db
 
 
-def _message_codec(path: Path, m: Any) -> MessageCodec:
+def _message_codec(
+    path: Path, m: Any, impl: Callable[[MessageCodec], Any] | None = None
+) -> MessageCodec:
     where = f"{path}: {m.name}"
     if m.is_extended_frame:
         raise ProtocolError(f"{where}: extended (29-bit) ids are not used by this protocol")
@@ -476,6 +508,7 @@ def _message_codec(path: Path, m: Any) -> MessageCodec:
         receivers=tuple(sorted(m.receivers)),
         comment=m.comment,
         implicit_sender=implicit,
+        impl=impl,
     )
 
 
@@ -586,10 +619,31 @@ def _layout(dlc: int, bits: list[_Bits]) -> list[_Field]:
     return fields
 
 
-def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tuple[Any, ...]], str]:
-    """Source of ``encode``/``decode`` for one message, compiled once."""
+# Bump when the generated text changes for the same DBC (it enters the digest).
+GENERATOR_VERSION = "1"
+GENERATED_MODULE = "ballbot_rt/protocol/_codec_gen.py"  # relative to the repository root
+REGENERATE = "python tools/gen_codec.py"  # the command that rewrites it
+# float parameters are exact for integers up to 2**53; wider integer signals stay int
+_FLOAT_EXACT_BITS = 53
+
+
+def dbc_digest(dbc_bytes: bytes) -> str:
+    """sha256 over the generator version and the DBC file's bytes (the generated module's key)."""
+    return hashlib.sha256(
+        f"ballbot_rt codec {GENERATOR_VERSION}\n".encode() + dbc_bytes
+    ).hexdigest()
+
+
+def _generate(mc: MessageCodec) -> str:
+    """Typed source of the class ``Msg_<name>`` (its ``encode``/``decode``) for one message.
+
+    The same text is ``exec``'d at run time (:func:`_exec_class`) and written into the
+    committed module :data:`GENERATED_MODULE` (:func:`generated_module_source`), which
+    mypyc can compile.
+    """
     dlc = mc.dlc
     implicit = mc.implicit_sender
+    n = mc.name
     bits = [_Bits("crc", 0, 8, False), _Bits("counter", 8, 4, False)]
     if not implicit:
         bits.append(_Bits("sender", 12, 4, False))
@@ -601,29 +655,38 @@ def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tup
             fmt += _DIRECT_CODES[(f.size, f.direct.signed)]
         else:
             fmt += "".join(_DIRECT_CODES[(size, False)] for _, size in f.pieces)
-    codec_struct = struct.Struct(fmt)
-    assert codec_struct.size == dlc
+    assert struct.calcsize(fmt) == dlc
 
     def raw_name(b: _Bits) -> str:
-        return {"crc": "c", "counter": "(counter & 15)", "sender": "(sender & 15)"}.get(
-            b.key, f"r{b.key}"
-        )
+        return {"crc": "_c", "counter": "_k", "sender": "_s"}.get(b.key, f"_r{b.key}")
 
-    # ---- encode: clamp + round each payload value, build the fields, CRC, pack
+    # ---- encode: clamp + round each payload value, build the fields, CRC, pack.
+    # The arguments are Any and become int/float inside the ``try`` (mypyc: a typed
+    # parameter would refuse a non-number with its own TypeError, not ProtocolError).
     params = ", ".join(("counter", "sender", *mc.signal_names))
-    enc = [f"def encode({params}):", "    try:"]
-    for i, s in enumerate(mc.signals):
-        if s.is_integer:
-            x = s.name
-        elif s.offset == 0:
-            x = f"{s.name} / {s.scale!r}"
+    enc = [
+        f"    def encode(self, {', '.join(f'{p}: Any' for p in params.split(', '))}) -> bytes:",
+        "        try:",
+        "            _k: int = counter & 15",
+        "            _s: int = sender & 15",
+    ]
+    for i, sig in enumerate(mc.signals):
+        if sig.is_integer:
+            x = sig.name
+        elif sig.offset == 0:
+            x = f"{sig.name} / {sig.scale!r}"
         else:
-            x = f"({s.name} - {s.offset!r}) / {s.scale!r}"
+            x = f"({sig.name} - {sig.offset!r}) / {sig.scale!r}"
+        # a float holds every integer up to 2**53 exactly; a wider one stays untyped
+        wide = sig.is_integer and sig.length_bits > _FLOAT_EXACT_BITS
         enc += [
-            f"        x = {x}",
-            f"        if x >= {s.raw_max}: r{i} = {s.raw_max}",
-            f"        elif x <= {s.raw_min}: r{i} = {s.raw_min}",
-            f"        else: r{i} = _round(x)",
+            f"            _x{i}{'' if wide else ': float'} = {x}",
+            f"            if _x{i} >= {sig.raw_max}:",
+            f"                _r{i} = {sig.raw_max}",
+            f"            elif _x{i} <= {sig.raw_min}:",
+            f"                _r{i} = {sig.raw_min}",
+            "            else:",
+            f"                _r{i} = round(_x{i})",
         ]
     byte_expr: dict[int, str] = {}  # frame byte → expression of its value
     pack_args: list[str] = []
@@ -644,99 +707,192 @@ def _generate(mc: MessageCodec) -> tuple[Callable[..., bytes], Callable[..., tup
             if b.signed:
                 v = f"({v} & {(1 << b.length_bits) - 1})"
             terms.append(f"({v} << {rel})" if rel else v)
-        enc.append(f"        w{j} = " + (" | ".join(terms) if terms else "0"))
+        enc.append(f"            _w{j} = " + (" | ".join(terms) if terms else "0"))
         for k in range(f.size):
             if f.size == 1:
-                byte_expr[f.offset] = f"w{j}"  # the members fill at most this byte
+                byte_expr[f.offset] = f"_w{j}"  # the members fill at most this byte
             else:
-                byte_expr[f.offset + k] = f"((w{j} >> {8 * k}) & 255)" if k else f"(w{j} & 255)"
+                byte_expr[f.offset + k] = f"((_w{j} >> {8 * k}) & 255)" if k else f"(_w{j} & 255)"
         for off, size in f.pieces:
             pack_args.append(
-                f"((w{j} >> {8 * off}) & {(1 << (8 * size)) - 1})" if len(f.pieces) > 1 else f"w{j}"
+                f"((_w{j} >> {8 * off}) & {(1 << (8 * size)) - 1})"
+                if len(f.pieces) > 1
+                else f"_w{j}"
             )
-    enc.append("    except (TypeError, ValueError, OverflowError):")
-    enc.append(f"        raise _ProtocolError(_mc._encode_problem(({params},))) from None")
+    enc.append("        except (TypeError, ValueError, OverflowError):")
+    enc.append(f"            raise _ProtocolError(self.mc._encode_problem(({params},))) from None")
     # implicit sender: its node id is one more CRC byte after the data ID (not sent)
-    reg = f"_T[{mc.crc_start} ^ (sender & 15)]" if implicit else str(mc.crc_start)
+    reg = f"_T[{mc.crc_start} ^ _s]" if implicit else str(mc.crc_start)
     for byte in range(1, dlc):
         table = "_TX" if byte == dlc - 1 else "_T"
-        enc.append(f"    c = {table}[{reg} ^ {byte_expr.get(byte, '0')}]")
-        reg = "c"
-    enc.append(f"    return _pack({', '.join(pack_args)})")
+        enc.append(f"        _c = {table}[{reg} ^ {byte_expr.get(byte, '0')}]")
+        reg = "_c"
+    enc.append(f"        return _pack_{n}({', '.join(pack_args)})")
 
-    # ---- decode: unpack the fields (struct checks the length), CRC over the bytes, scale
+    # ---- decode: unpack the fields (struct checks the length), CRC over the bytes the
+    # fields hold (ints all the way: no indexing of ``data``), scale
     targets: list[str] = []
     value_of: dict[str, str] = {}
     run_lines: list[str] = []
+    frame_byte: dict[int, str] = {}  # frame byte → expression of it from the fields
+
+    def field_bytes(name: str, first: int, size: int, signed: bool) -> None:
+        for k in range(size):
+            shifted = f"({name} >> {8 * k})" if k else name
+            frame_byte[first + k] = shifted if size == 1 and not signed else f"({shifted} & 255)"
+
     for j, f in enumerate(fields):
         if f.direct is not None:
-            name = "crc" if f.direct.key == "crc" else f"r{f.direct.key}"
+            name = "_crc" if f.direct.key == "crc" else f"_r{f.direct.key}"
             targets.append(name)
             value_of[f.direct.key] = name
+            field_bytes(name, f.offset, f.size, f.direct.signed)
             continue
         if len(f.pieces) == 1:
-            targets.append(f"w{j}")
+            targets.append(f"_w{j}")
+            field_bytes(f"_w{j}", f.offset, f.size, False)
         else:
             parts = []
-            for off, _size in f.pieces:
-                targets.append(f"w{j}_{off}")
-                parts.append(f"(w{j}_{off} << {8 * off})" if off else f"w{j}_{off}")
-            run_lines.append(f"    w{j} = " + " | ".join(parts))
+            for off, size in f.pieces:
+                targets.append(f"_w{j}_{off}")
+                parts.append(f"(_w{j}_{off} << {8 * off})" if off else f"_w{j}_{off}")
+                field_bytes(f"_w{j}_{off}", f.offset + off, size, False)
+            run_lines.append(f"        _w{j} = " + " | ".join(parts))
         for b in f.members:
             rel = b.start_bit - 8 * f.offset
             expr = (
-                f"((w{j} >> {rel}) & {(1 << b.length_bits) - 1})"
+                f"((_w{j} >> {rel}) & {(1 << b.length_bits) - 1})"
                 if rel
-                else (f"(w{j} & {(1 << b.length_bits) - 1})")
+                else (f"(_w{j} & {(1 << b.length_bits) - 1})")
             )
             if b.signed:
                 half = 1 << (b.length_bits - 1)
                 expr = f"(({expr} ^ {half}) - {half})"  # two's complement sign extension
             value_of[b.key] = expr
-    if not implicit:
-        signature = "data"
-    elif mc.sender_id is None:
-        signature = "data, sender"  # unbound: the caller names the node checked against
-    else:
-        signature = f"data, sender={mc.sender_id}"
-    dec = [
-        f"def decode({signature}):",
-        "    try:",
-        f"        {', '.join(targets)}, = _unpack(data)",
-        "    except (_StructError, TypeError):",
-        "        raise _ProtocolError(_mc._dlc_problem(data)) from None",
-        *run_lines,
-    ]
-    reg = f"_T[{mc.crc_start} ^ (sender & 15)]" if implicit else str(mc.crc_start)
-    for byte in range(1, dlc):
-        table = "_TX" if byte == dlc - 1 else "_T"
-        dec.append(f"    c = {table}[{reg} ^ data[{byte}]]")
-        reg = "c"
-    out = ["c == crc", value_of["counter"], "sender" if implicit else value_of["sender"]]
+    out = ["_c == _crc", value_of["counter"], "sender" if implicit else value_of["sender"]]
+    types = ["bool", "int", "int"]
     for i, s in enumerate(mc.signals):
         raw = value_of[str(i)]
+        types.append("int" if s.is_integer else "float")
         if s.is_integer:
             out.append(raw)
         elif s.offset == 0:
             out.append(f"{raw} * {s.scale!r}")
         else:
             out.append(f"({raw} * {s.scale!r} + {s.offset!r})")
-    dec.append("    return (" + ", ".join(out) + ",)")
+    result = f"tuple[{', '.join(types)}]"
+    if implicit:  # default: the node bound by bind_sender (unbound: the caller must say)
+        dec = [
+            f"    def decode(self, data: Any, sender: int | None = None) -> {result}:",
+            "        if sender is None:",
+            "            sender = self.sender_id",
+            "            if sender is None:",
+            f'                raise TypeError("{n}.decode(): implicit sender: which node sent it?")',
+        ]
+    else:
+        dec = [f"    def decode(self, data: Any) -> {result}:"]
+    dec += [
+        "        try:",
+        f"            {', '.join(targets)}, = _unpack_{n}(data)",
+        "        except (struct.error, TypeError):",
+        "            raise _ProtocolError(self.mc._dlc_problem(data)) from None",
+        *run_lines,
+    ]
+    reg = f"_T[{mc.crc_start} ^ (sender & 15)]" if implicit else str(mc.crc_start)
+    for byte in range(1, dlc):
+        table = "_TX" if byte == dlc - 1 else "_T"
+        dec.append(f"        _c = {table}[{reg} ^ {frame_byte[byte]}]")
+        reg = "_c"
+    dec.append("        return (" + ", ".join(out) + ",)")
 
-    source = f"# struct {fmt!r}\n" + "\n".join(enc) + "\n\n\n" + "\n".join(dec) + "\n"
+    head = [
+        f"# struct {fmt!r}",
+        f"_S_{n}: Final = struct.Struct({fmt!r})",
+        f"_pack_{n}: Final[Callable[..., bytes]] = _S_{n}.pack",
+        f"_unpack_{n}: Final[Callable[[Any], tuple[{', '.join(['int'] * len(targets))}]]] = _S_{n}.unpack",
+        "",
+        "",
+        f"class Msg_{n}:",
+        f'    """{n}: encode/decode of its frames (ballbot_rt.protocol.codec)."""',
+        "",
+        "    def __init__(self, mc: Any) -> None:",
+        "        self.mc = mc  # the MessageCodec: names and ids for the error messages",
+        "        self.sender_id: int | None = None  # implicit sender: the bound node",
+        "",
+    ]
+    return "\n".join([*head, *enc, "", *dec]) + "\n"
+
+
+# The names a generated class uses besides builtins (the generated module imports the same).
+_PRELUDE = """\
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from typing import Any, Final
+
+from ..errors import ProtocolError as _ProtocolError
+from .crc import TABLE, TABLE_XOROUT
+
+_T: Final = TABLE
+_TX: Final = TABLE_XOROUT
+"""
+
+
+def _exec_class(mc: MessageCodec) -> Callable[[MessageCodec], Any]:
+    """``Msg_<name>`` of :func:`_generate`, compiled from its source at run time."""
     namespace: dict[str, Any] = {
+        "struct": struct,
+        "Callable": Callable,
+        "Any": Any,
+        "Final": Final,
+        "_ProtocolError": ProtocolError,
         "_T": _crc.TABLE,
         "_TX": _crc.TABLE_XOROUT,
-        "_round": round,
-        "_pack": codec_struct.pack,
-        "_unpack": codec_struct.unpack,
-        "_StructError": struct.error,
-        "_ProtocolError": ProtocolError,
-        "_mc": mc,
     }
-    code = compile(source, f"<ballbot_rt codec {mc.name}>", "exec")
+    flags = __future__.annotations.compiler_flag  # annotations are for mypyc, not evaluated
+    code = compile(mc.source, f"<ballbot_rt codec {mc.name}>", "exec", flags, dont_inherit=True)
     exec(code, namespace)
-    return namespace["encode"], namespace["decode"], source
+    return namespace[f"Msg_{mc.name}"]
+
+
+def generated_module_source(dbc_path: str | Path) -> str:
+    """The text of :data:`GENERATED_MODULE` for a DBC (``tools/gen_codec.py`` writes it)."""
+    p = Path(dbc_path)
+    codec = Codec.from_dbc(p, generated=False)
+    header = (
+        f'"""Encode/decode of every message of {p.name}, generated by {REGENERATE}."""\n'
+        "\n"
+        "# Generated, do not edit: edit the DBC, then run the command above.\n"
+        f"# DBC: {p.name}\n"
+        f"# digest: sha256 of generator version {GENERATOR_VERSION} + the DBC bytes\n"
+    )
+    body = "\n\n".join(mc.source for mc in codec)
+    classes = "".join(f"    {mc.name!r}: Msg_{mc.name},\n" for mc in codec)
+    return (
+        f"{header}\n{_PRELUDE}\nDBC_NAME: Final = {p.name!r}\n"
+        f"DIGEST: Final = {dbc_digest(p.read_bytes())!r}\n"
+        f"SOURCE_DIGEST: Final = {_source_digest(codec.messages)!r}  # sha256 of the classes\n"
+        f"\n\n{body}\n\nMESSAGES: Final[dict[str, Any]] = {{\n{classes}}}\n"
+    )
+
+
+def _source_digest(messages: tuple[MessageCodec, ...]) -> str:
+    """sha256 of the generated classes' text (what the module holds after its header)."""
+    return hashlib.sha256("\n\n".join(mc.source for mc in messages).encode()).hexdigest()
+
+
+def _generated_classes(dbc_path: Path) -> dict[str, Any]:
+    """The committed module's classes (by message name; ``"__source__"``: their text's
+    digest) if it was generated from these DBC bytes, else none."""
+    try:
+        from . import _codec_gen
+    except ImportError:  # pragma: no cover - the module is committed
+        return {}
+    if dbc_digest(dbc_path.read_bytes()) != _codec_gen.DIGEST:
+        _log.debug("%s: not the DBC of %s: exec'd codec", dbc_path, GENERATED_MODULE)
+        return {}
+    return {**_codec_gen.MESSAGES, "__source__": _codec_gen.SOURCE_DIGEST}
 
 
 _CRC_TABLE_ARRAY: list[Any] = []

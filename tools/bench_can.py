@@ -4,6 +4,7 @@
     .venv/bin/python tools/bench_can.py                 # every section
     .venv/bin/python tools/bench_can.py codec           # µs per encode/decode, codec vs cantools
     .venv/bin/python tools/bench_can.py codec-variants  # why the codec packs one int (vs struct)
+    .venv/bin/python tools/bench_can.py codec-gen       # exec'd vs the generated module (mypyc)
 
 Sections are the functions registered in ``SECTIONS`` (name → function(args)); the
 simulator's sections (simulator µs per control period, lockstep cycles/s over the virtual
@@ -39,6 +40,12 @@ def _best_us(stmt: str, env: dict, repeat: int, run_s: float) -> float:
     return min(timer.repeat(repeat=repeat, number=number)) / number * 1e6
 
 
+def _heading(header: str) -> None:
+    """A table's column names, underlined."""
+    print(header)
+    print("-" * len(header))
+
+
 def _sample_values(mc: MessageCodec) -> list[float | int]:
     """Representative non-trivial values (a third of the way up each signal's range)."""
     out: list[float | int] = []
@@ -55,12 +62,10 @@ def bench_codec(args: argparse.Namespace) -> None:
     print("\n## codec: µs per call (best of", args.repeat, "runs), generated codec vs cantools")
     print("   cantools encode: encode_message(name, dict) incl. its range checks, *no* CRC;")
     print("   cantools decode: decode_message(id, data, decode_choices=False)\n")
-    header = (
+    _heading(
         f"{'message':22s} {'dlc':>3s} {'encode':>8s} {'cantools':>9s} {'ratio':>6s}"
         f" {'decode':>8s} {'cantools':>9s} {'ratio':>6s}"
     )
-    print(header)
-    print("-" * len(header))
     totals: dict[str, tuple[float, float]] = {}
     for mc in codec:
         values = _sample_values(mc)
@@ -92,19 +97,7 @@ def bench_codec(args: argparse.Namespace) -> None:
             f"{mc.name:22s} {mc.dlc:3d} {enc_us:8.3f} {ct_enc:9.2f} {ct_enc / enc_us:5.0f}x"
             f" {dec_us:8.3f} {ct_dec:9.2f} {ct_dec / dec_us:5.0f}x"
         )
-    sched = codec.schedule
-    sensors = sched.answers
-    commands = sched.commands
-    controller = (
-        totals[sched.sync][0]
-        + sum(totals[n][1] for n in sensors)
-        + sum(totals[n][0] for n in commands)
-    )
-    plant = (
-        totals[sched.sync][1]
-        + sum(totals[n][0] for n in sensors)
-        + sum(totals[n][1] for n in commands)
-    )
+    controller, plant = _per_cycle(codec, totals)
     period_us = 1e6 / cfg.control.rate_hz
     print(
         f"\nper control cycle: controller codec work {controller:.2f} µs"
@@ -119,6 +112,72 @@ def bench_codec(args: argparse.Namespace) -> None:
     print(
         f"bus load at {cfg.control.rate_hz:g} Hz, {cfg.can.bitrate / 1e6:g} Mbit/s:"
         f" {100 * nominal:.1f} % unstuffed, {100 * load:.1f} % worst-case stuffed"
+    )
+
+
+def _per_cycle(codec: Codec, totals: dict[str, tuple[float, float]]) -> tuple[float, float]:
+    """µs of codec work per control cycle: (controller side, simulator side), from
+    ``totals`` (message → (encode µs, decode µs)) and the DBC's cycle schedule."""
+    sched = codec.schedule
+    controller = (
+        totals[sched.sync][0]
+        + sum(totals[n][1] for n in sched.answers)
+        + sum(totals[n][0] for n in sched.commands)
+    )
+    plant = (
+        totals[sched.sync][1]
+        + sum(totals[n][0] for n in sched.answers)
+        + sum(totals[n][1] for n in sched.commands)
+    )
+    return controller, plant
+
+
+def bench_codec_gen(args: argparse.Namespace) -> None:
+    """The same generated classes exec'd (interpreted) vs imported from _codec_gen.
+
+    Compiled when ``mypyc ballbot_rt/protocol/_codec_gen.py`` has been run in the tree
+    (then the module's file is a .so; remove it afterwards, it shadows the source).
+    """
+    from ballbot_rt.protocol import _codec_gen
+
+    gen = Codec.from_config(args.cfg)
+    ref = Codec.from_dbc(args.cfg.dbc_path, args.cfg.can.ids, args.cfg.can.nodes, generated=False)
+    where = Path(_codec_gen.__file__).name
+    kind = "compiled (mypyc)" if where.endswith((".so", ".pyd")) else "interpreted"
+    print(f"\n## codec-gen: µs per call (best of {args.repeat} runs), exec'd vs {where}, {kind}")
+    print(f"   generated module in use: {gen.generated}\n")
+    _heading(
+        f"{'message':22s} {'encode':>8s} {'gen':>8s} {'ratio':>6s}"
+        f" {'decode':>8s} {'gen':>8s} {'ratio':>6s}"
+    )
+    tot_ref: dict[str, tuple[float, float]] = {}
+    tot_gen: dict[str, tuple[float, float]] = {}
+    for mc in gen:
+        values = _sample_values(mc)
+        names = [f"v{i}" for i in range(len(values))]
+        call = ", ".join(("5", "2", *names))
+        out = []
+        for c, totals in ((ref, tot_ref), (gen, tot_gen)):
+            m = c[mc.name]
+            data = bytearray(m.encode(5, 2, *values))  # python-can's Message.data type
+            env = {"enc": m.encode, "dec": m.decode, "data": data}
+            env |= dict(zip(names, values, strict=True))
+            enc_us = _best_us(f"enc({call})", env, args.repeat, args.run_time)
+            unbound = m.implicit_sender and m.sender_id is None  # (a node not configured)
+            dec_us = _best_us(
+                "dec(data, 2)" if unbound else "dec(data)", env, args.repeat, args.run_time
+            )
+            totals[mc.name] = (enc_us, dec_us)
+            out.append((enc_us, dec_us))
+        (re_, rd), (ge, gd) = out
+        print(
+            f"{mc.name:22s} {re_:8.3f} {ge:8.3f} {re_ / ge:5.1f}x"
+            f" {rd:8.3f} {gd:8.3f} {rd / gd:5.1f}x"
+        )
+    (rc, rp), (gc, gp) = _per_cycle(ref, tot_ref), _per_cycle(gen, tot_gen)
+    print(
+        f"\nper control cycle: controller codec work {rc:.2f} → {gc:.2f} µs,"
+        f" simulator side {rp:.2f} → {gp:.2f} µs (exec'd → generated)"
     )
 
 
@@ -195,6 +254,7 @@ def bench_codec_variants(args: argparse.Namespace) -> None:  # protocol-fact-ok:
 SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {
     "codec": bench_codec,
     "codec-variants": bench_codec_variants,
+    "codec-gen": bench_codec_gen,
 }
 
 # The simulator's sections (tools/bench_sim.py): sim (µs per control period), bus

@@ -18,7 +18,7 @@ _TX: Final = TABLE_XOROUT
 
 DBC_NAME: Final = 'ballbot.dbc'
 DIGEST: Final = 'ee2ff77097d73ffd63daf69d96ce0c0e226ae83e1d20027178a2471fdd5d0a73'
-SOURCE_DIGEST: Final = '30339bb80c2f58bf60b2c7e72efb234d731a1e95521dc82dafdfb667ca6a4d47'  # sha256 of the classes
+SOURCE_DIGEST: Final = 'f899f356bf9b8a62effdee82e27fd022502baa8320edbee75418d6e250629652'  # sha256 of the classes
 
 
 # struct '<BBB'
@@ -35,6 +35,7 @@ class Msg_ESTOP:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Reason: Any) -> bytes:
+        """The frame of counter, sender, Reason."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -53,6 +54,7 @@ class Msg_ESTOP:
         return _pack_ESTOP(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, Reason) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_ESTOP(data)
         except (struct.error, TypeError):
@@ -76,6 +78,7 @@ class Msg_SYNC:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any) -> bytes:
+        """The frame of counter, sender."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -86,6 +89,7 @@ class Msg_SYNC:
         return _pack_SYNC(_c, _w1)
 
     def decode(self, data: Any) -> tuple[bool, int, int]:
+        """(crc_ok, counter, sender) of a frame."""
         try:
             _crc, _w1, = _unpack_SYNC(data)
         except (struct.error, TypeError):
@@ -108,6 +112,7 @@ class Msg_DRIVE_CMD:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, CurrentX: Any, CurrentY: Any, Enable: Any) -> bytes:
+        """The frame of counter, sender, CurrentX [A], CurrentY [A], Enable."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -143,6 +148,7 @@ class Msg_DRIVE_CMD:
         return _pack_DRIVE_CMD(_c, ((_w1 >> 0) & 4294967295), ((_w1 >> 32) & 255))
 
     def decode(self, data: Any, sender: int | None = None) -> tuple[bool, int, int, float, float, int]:
+        """(crc_ok, counter, sender, CurrentX [A], CurrentY [A], Enable) of a frame."""
         if sender is None:
             sender = self.sender_id
             if sender is None:
@@ -174,6 +180,7 @@ class Msg_DRIVE_Z_CMD:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Current: Any, Enable: Any) -> bytes:
+        """The frame of counter, sender, Current [A], Enable."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -200,6 +207,7 @@ class Msg_DRIVE_Z_CMD:
         return _pack_DRIVE_Z_CMD(_c, ((_w1 >> 0) & 65535), ((_w1 >> 16) & 255))
 
     def decode(self, data: Any, sender: int | None = None) -> tuple[bool, int, int, float, int]:
+        """(crc_ok, counter, sender, Current [A], Enable) of a frame."""
         if sender is None:
             sender = self.sender_id
             if sender is None:
@@ -229,6 +237,7 @@ class Msg_IMU_ANGLES:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Pitch: Any, Roll: Any, Yaw: Any, ImuStatus: Any) -> bytes:
+        """The frame of counter, sender, Pitch [deg], Roll [deg], Yaw [deg], ImuStatus."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -274,6 +283,7 @@ class Msg_IMU_ANGLES:
         return _pack_IMU_ANGLES(_c, _w1, _r0, _r1, _w4)
 
     def decode(self, data: Any) -> tuple[bool, int, int, float, float, float, int]:
+        """(crc_ok, counter, sender, Pitch [deg], Roll [deg], Yaw [deg], ImuStatus) of a frame."""
         try:
             _crc, _w1, _r0, _r1, _w4, = _unpack_IMU_ANGLES(data)
         except (struct.error, TypeError):
@@ -302,6 +312,7 @@ class Msg_IMU_RATES:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, PitchRate: Any, RollRate: Any, YawRate: Any) -> bytes:
+        """The frame of counter, sender, PitchRate [deg/s], RollRate [deg/s], YawRate [deg/s]."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -339,6 +350,7 @@ class Msg_IMU_RATES:
         return _pack_IMU_RATES(_c, _w1, _r0, _r1, _r2)
 
     def decode(self, data: Any) -> tuple[bool, int, int, float, float, float]:
+        """(crc_ok, counter, sender, PitchRate [deg/s], RollRate [deg/s], YawRate [deg/s]) of a frame."""
         try:
             _crc, _w1, _r0, _r1, _r2, = _unpack_IMU_RATES(data)
         except (struct.error, TypeError):
@@ -367,6 +379,7 @@ class Msg_DRIVE_X_STATUS:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Position: Any, Velocity: Any, DriveState: Any, FaultOvercurrent: Any, FaultOvertemp: Any, FaultEncoder: Any, FaultWatchdog: Any, FaultEstop: Any, FaultUndervoltage: Any) -> bytes:
+        """The frame of counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -445,6 +458,7 @@ class Msg_DRIVE_X_STATUS:
         return _pack_DRIVE_X_STATUS(_c, _w1, _r1, _w3)
 
     def decode(self, data: Any, sender: int | None = None) -> tuple[bool, int, int, int, float, int, int, int, int, int, int, int]:
+        """(crc_ok, counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage) of a frame."""
         if sender is None:
             sender = self.sender_id
             if sender is None:
@@ -475,6 +489,7 @@ class Msg_DRIVE_Y_STATUS:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Position: Any, Velocity: Any, DriveState: Any, FaultOvercurrent: Any, FaultOvertemp: Any, FaultEncoder: Any, FaultWatchdog: Any, FaultEstop: Any, FaultUndervoltage: Any) -> bytes:
+        """The frame of counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -553,6 +568,7 @@ class Msg_DRIVE_Y_STATUS:
         return _pack_DRIVE_Y_STATUS(_c, _w1, _r1, _w3)
 
     def decode(self, data: Any, sender: int | None = None) -> tuple[bool, int, int, int, float, int, int, int, int, int, int, int]:
+        """(crc_ok, counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage) of a frame."""
         if sender is None:
             sender = self.sender_id
             if sender is None:
@@ -583,6 +599,7 @@ class Msg_DRIVE_Z_STATUS:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, Position: Any, Velocity: Any, DriveState: Any, FaultOvercurrent: Any, FaultOvertemp: Any, FaultEncoder: Any, FaultWatchdog: Any, FaultEstop: Any, FaultUndervoltage: Any) -> bytes:
+        """The frame of counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -661,6 +678,7 @@ class Msg_DRIVE_Z_STATUS:
         return _pack_DRIVE_Z_STATUS(_c, _w1, _r1, _w3)
 
     def decode(self, data: Any, sender: int | None = None) -> tuple[bool, int, int, int, float, int, int, int, int, int, int, int]:
+        """(crc_ok, counter, sender, Position [counts], Velocity [rad/s], DriveState, FaultOvercurrent, FaultOvertemp, FaultEncoder, FaultWatchdog, FaultEstop, FaultUndervoltage) of a frame."""
         if sender is None:
             sender = self.sender_id
             if sender is None:
@@ -691,6 +709,7 @@ class Msg_HEARTBEAT_CONTROLLER:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, NodeState: Any) -> bytes:
+        """The frame of counter, sender, NodeState."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -709,6 +728,7 @@ class Msg_HEARTBEAT_CONTROLLER:
         return _pack_HEARTBEAT_CONTROLLER(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, NodeState) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_HEARTBEAT_CONTROLLER(data)
         except (struct.error, TypeError):
@@ -732,6 +752,7 @@ class Msg_HEARTBEAT_IMU:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, NodeState: Any) -> bytes:
+        """The frame of counter, sender, NodeState."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -750,6 +771,7 @@ class Msg_HEARTBEAT_IMU:
         return _pack_HEARTBEAT_IMU(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, NodeState) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_HEARTBEAT_IMU(data)
         except (struct.error, TypeError):
@@ -773,6 +795,7 @@ class Msg_HEARTBEAT_DRIVE_X:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, NodeState: Any) -> bytes:
+        """The frame of counter, sender, NodeState."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -791,6 +814,7 @@ class Msg_HEARTBEAT_DRIVE_X:
         return _pack_HEARTBEAT_DRIVE_X(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, NodeState) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_HEARTBEAT_DRIVE_X(data)
         except (struct.error, TypeError):
@@ -814,6 +838,7 @@ class Msg_HEARTBEAT_DRIVE_Y:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, NodeState: Any) -> bytes:
+        """The frame of counter, sender, NodeState."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -832,6 +857,7 @@ class Msg_HEARTBEAT_DRIVE_Y:
         return _pack_HEARTBEAT_DRIVE_Y(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, NodeState) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_HEARTBEAT_DRIVE_Y(data)
         except (struct.error, TypeError):
@@ -855,6 +881,7 @@ class Msg_HEARTBEAT_DRIVE_Z:
         self.sender_id: int | None = None  # implicit sender: the bound node
 
     def encode(self, counter: Any, sender: Any, NodeState: Any) -> bytes:
+        """The frame of counter, sender, NodeState."""
         try:
             _k: int = counter & 15
             _s: int = sender & 15
@@ -873,6 +900,7 @@ class Msg_HEARTBEAT_DRIVE_Z:
         return _pack_HEARTBEAT_DRIVE_Z(_c, _w1, _r0)
 
     def decode(self, data: Any) -> tuple[bool, int, int, int]:
+        """(crc_ok, counter, sender, NodeState) of a frame."""
         try:
             _crc, _w1, _r0, = _unpack_HEARTBEAT_DRIVE_Z(data)
         except (struct.error, TypeError):

@@ -670,8 +670,10 @@ def _generate(mc: MessageCodec) -> str:
     # The arguments are Any and become int/float inside the ``try`` (mypyc: a typed
     # parameter would refuse a non-number with its own TypeError, not ProtocolError).
     params = ", ".join(("counter", "sender", *mc.signal_names))
+    units = ", ".join(f"{g.name} [{g.unit}]" if g.unit else g.name for g in mc.signals)
     enc = [
         f"    def encode(self, {', '.join(f'{p}: Any' for p in params.split(', '))}) -> bytes:",
+        f'        """The frame of counter, sender{", " if units else ""}{units}."""',
         "        try:",
         "            _k: int = counter & 15",
         "            _s: int = sender & 15",
@@ -797,6 +799,9 @@ def _generate(mc: MessageCodec) -> str:
         ]
     else:
         dec = [f"    def decode(self, data: Any) -> {result}:"]
+    dec.insert(
+        1, f'        """(crc_ok, counter, sender{", " if units else ""}{units}) of a frame."""'
+    )
     dec += [
         "        try:",
         f"            {', '.join(targets)}, = _unpack_{n}(data)",

@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 # The modules compiled by mypyc (paths below the repo root): the per-cycle path of a
 # lockstep run, controller then simulator. Chosen by cProfile of
 # ``ballbot-rt run --plan plans/1m_diag.npz --sim --lockstep`` and tools/bench_cycle.py.
-# Extend here (e.g. the generated codec module, once committed); a module in this list may
+# Extend here; a module in this list may
 # not be monkeypatched or subclassed from interpreted code (docs/DESIGN.md §5.8).
 COMPILED = [
     # controller: the loop, the link's frame handling, safety, state machine, control laws
@@ -35,6 +35,7 @@ COMPILED = [
     "ballbot_rt/control/quiet.py",
     "ballbot_rt/protocol/e2e.py",
     "ballbot_rt/protocol/crc.py",
+    "ballbot_rt/protocol/_codec_gen.py",  # the DBC's encoders/decoders (tools/gen_codec.py)
     # simulator: the planar plant (stick–slip sub-steps) and the simulated nodes
     "ballbot_rt/sim/plant.py",
     "ballbot_rt/sim/nodes.py",

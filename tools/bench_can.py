@@ -135,8 +135,8 @@ def _per_cycle(codec: Codec, totals: dict[str, tuple[float, float]]) -> tuple[fl
 def bench_codec_gen(args: argparse.Namespace) -> None:
     """The same generated classes exec'd (interpreted) vs imported from _codec_gen.
 
-    Compiled when ``mypyc ballbot_rt/protocol/_codec_gen.py`` has been run in the tree
-    (then the module's file is a .so; remove it afterwards, it shadows the source).
+    Compiled as built by ``pip install -e .`` (setup.py's ``COMPILED``, docs/DESIGN.md §5.8);
+    ``BALLBOT_RT_PURE=1`` for the interpreted module.
     """
     from ballbot_rt.protocol import _codec_gen
 

@@ -15,6 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from setuptools import setup
+from setuptools.command.build_ext import build_ext as _build_ext
+
+try:  # setuptools' vendored distutils (Python ≥ 3.12 has no stdlib distutils)
+    from distutils.errors import CCompilerError, DistutilsError
+except ImportError:  # pragma: no cover
+    from setuptools._distutils.errors import CCompilerError, DistutilsError
 
 HERE = Path(__file__).resolve().parent
 
@@ -83,4 +89,25 @@ def _ext_modules() -> list[Any]:
     return mypycify([*flags, *COMPILED], opt_level="3", debug_level="0", group_name=GROUP_NAME)
 
 
-setup(ext_modules=_ext_modules())
+class BuildExt(_build_ext):
+    """build_ext that falls back to pure Python when the C build fails (no gcc, no headers).
+
+    The package is then exactly as ``BALLBOT_RT_PURE=1`` builds it: every module runs from
+    its ``.py`` (correct, ≈ 3× slower in lockstep), and the build says so in one line.
+    """
+
+    def run(self) -> None:
+        """Build the extensions; on a compiler failure record none and go on pure."""
+        try:
+            super().run()
+        except (CCompilerError, DistutilsError, OSError) as exc:
+            _write_build_info([])
+            self.extensions = []
+            print(
+                f"ballbot_rt: the compiled hot path could not be built ({exc}); installing "
+                "pure Python (lockstep ≈ 3× slower; docs/DESIGN.md §5.8)",
+                file=sys.stderr,
+            )
+
+
+setup(ext_modules=_ext_modules(), cmdclass={"build_ext": BuildExt})

@@ -160,6 +160,7 @@ class PlaneController:
         "_kt",
         "_l",
         "_limit_a",
+        "_quiet_law",
         "current_a",
         "inner",
         "outer",
@@ -195,7 +196,8 @@ class PlaneController:
         self._inv_fc_torque = 1.0 / params.friction_comp_torque_nm
         f_hz = params.friction_comp_filter_hz
         self._fc_alpha = 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 1.0
-        self.quiet = QuietRest(params.quiet) if params.quiet is not None else None
+        self._quiet_law = QuietRest(params.quiet) if params.quiet is not None else None
+        self.quiet = self._quiet_law  # None while released (release_quiet) or off
         self.reset()
 
     def reset(self, current_a: float = 0.0) -> None:
@@ -206,6 +208,7 @@ class PlaneController:
         """
         self.outer.reset()
         self.inner.reset()
+        self.quiet = self._quiet_law  # a released quiet law is back (release_quiet)
         if self.quiet is not None:
             self.quiet.reset()
         lim = self._limit_a
@@ -222,6 +225,16 @@ class PlaneController:
         self.saturated = False
         self.phi_c_saturated = False
         self.valid = True
+
+    def release_quiet(self) -> None:
+        """The continuous law alone until the next :meth:`reset` (the STOP ramp).
+
+        The ramp scales the command; the quiet law's pushes and what it learns from them
+        (docs/DESIGN.md §3.5) assume they act in full, so it hands back for good.
+        """
+        if self.quiet is not None:
+            self.quiet.reset()
+            self.quiet = None
 
     def update(
         self,
@@ -351,3 +364,8 @@ class BallbotController:
         """Reset both planes; each slew limit starts from its drive's current [A]."""
         self.x.reset(current_x_a)
         self.y.reset(current_y_a)
+
+    def release_quiet(self) -> None:
+        """Both planes on the continuous law until the next reset (the STOP ramp)."""
+        self.x.release_quiet()
+        self.y.release_quiet()

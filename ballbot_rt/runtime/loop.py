@@ -600,8 +600,12 @@ class ControlLoop:
         elif new is State.HOLD:
             self._plan_row(self._plan_rows - 1)
             ref.dphi_x = ref.dphi_y = ref.dth_x = ref.dth_y = 0.0
-        elif new is State.STOP and prev is State.HOLD:
-            self._final_err = track_err
+        elif new is State.STOP:
+            # The ramp scales the command: the quiet-rest law's events would not act in
+            # full, and it would learn a wrong friction from them (docs/DESIGN.md §3.5).
+            self.ctrl.release_quiet()
+            if prev is State.HOLD:
+                self._final_err = track_err
 
     def _fault(self, k: int, fault: Fault) -> None:
         """Enter FAULT in cycle ``k``: this cycle already commands zero current, Enable = 0

@@ -203,3 +203,24 @@ def test_a_push_that_does_not_break_away_is_raised(hw: HwConfig) -> None:
     assert q.pulse_nm > 0.3
     assert BRAKE in modes, "no push ever broke away"
     assert q.breakaway_nm >= hw.control.quiet.hold_nm + 0.3
+
+
+def test_release_hands_back_for_good_until_reset(hw: HwConfig) -> None:
+    """The STOP ramp's release (runtime/loop.py): the continuous law alone until the next
+    reset brings the quiet law back from its start."""
+    on = PlaneController(ControlParams.from_config(quiet_cfg(hw)))
+    law = on.quiet
+    for _ in range(400):
+        on.update(1e-5, 0.0, 0.0, 0.0)
+    assert law is not None and law.mode == HOLD
+    on.release_quiet()
+    assert on.quiet is None and law.mode == OFF
+    # It never takes over again, however long the robot stays stuck at rest.
+    for _ in range(1000):
+        on.update(1e-5, 0.0, 0.0, 0.0)
+    assert on.quiet is None and law.mode == OFF
+    on.reset()
+    assert on.quiet is law and law.mode == OFF
+    for _ in range(400):
+        on.update(1e-5, 0.0, 0.0, 0.0)
+    assert law.mode == HOLD

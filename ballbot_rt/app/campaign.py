@@ -684,6 +684,64 @@ def _nearest(values: Sequence[Any], nominal: Any) -> Any:
     return min(values, key=lambda v: abs(v - nominal))
 
 
+MAX_BOX_CANDIDATES = 200_000  # joint boxes tried at most (a spec's grid bounds them)
+
+
+def joint_boxes(
+    spec: CampaignSpec, rows: Sequence[Mapping[str, str]], base_cfg: Any
+) -> list[dict[str, list[Any]]] | None:
+    """The largest boxes around the nominal in which every scenario passes.
+
+    A box is one contiguous range of listed values per envelope axis, each containing the
+    axis's nominal (the nearest listed); it passes when every scenario whose envelope
+    values lie in it passed. Returned: the maximal passing boxes (none contains another),
+    largest first (by the product of the ranges' value counts), as axis → [lo, hi]. None
+    when an axis is not numeric, no scenario ran at the nominal, or the grid would need
+    more than ``MAX_BOX_CANDIDATES`` boxes.
+    """
+    axes = list(spec.envelope_axes)
+    if not axes:
+        return None
+    orders: list[list[Any]] = []
+    starts: list[int] = []
+    for key in axes:
+        values = dict(spec.axes)[key]
+        if not all(isinstance(v, (int, float)) for v in values):
+            return None
+        order = sorted(values)
+        orders.append(order)
+        starts.append(order.index(_nearest(order, _nominal(base_cfg, key))))
+    ranges = [
+        [(lo, hi) for lo in range(i + 1) for hi in range(i, len(order))]
+        for order, i in zip(orders, starts, strict=True)
+    ]
+    if math.prod(len(r) for r in ranges) > MAX_BOX_CANDIDATES:
+        return None
+    # Per grid point (index per axis): did every scenario there pass (False if any failed)?
+    index = [{_value_text(v): j for j, v in enumerate(order)} for order in orders]
+    ok: dict[tuple[int, ...], bool] = {}
+    for r in rows:
+        pt = tuple(ix[r[key]] for ix, key in zip(index, axes, strict=True))
+        ok[pt] = ok.get(pt, True) and r["passed"] == "1"
+    if not ok.get(tuple(starts), False):
+        return None
+    passing = []
+    for box in itertools.product(*ranges):
+        points = itertools.product(*(range(lo, hi + 1) for lo, hi in box))
+        if all(ok.get(pt, True) for pt in points):  # an unrun point does not fail a box
+            passing.append(box)
+
+    def inside(a: tuple[tuple[int, int], ...], b: tuple[tuple[int, int], ...]) -> bool:
+        return all(bl <= al and ah <= bh for (al, ah), (bl, bh) in zip(a, b, strict=True))
+
+    maximal = [b for b in passing if not any(c != b and inside(b, c) for c in passing)]
+    maximal.sort(key=lambda b: -math.prod(hi - lo + 1 for lo, hi in b))
+    return [
+        {key: [order[lo], order[hi]] for key, order, (lo, hi) in zip(axes, orders, b, strict=True)}
+        for b in maximal
+    ]
+
+
 def _contiguous(values: Sequence[Any], ok: Sequence[Any], nominal: Any) -> list[Any] | None:
     """[lo, hi]: the passing values around the nominal without a failing one in between."""
     if not all(isinstance(v, (int, float)) for v in values) or not ok:
@@ -810,6 +868,7 @@ class CampaignResult:
     out_dir: Path
     ran: int  # scenarios run by this call (the rest were resumed from results.jsonl)
     wall_s: float
+    boxes: list[dict[str, list[Any]]] | None = None  # joint_boxes: largest all-pass boxes
 
     @property
     def failed(self) -> int:
@@ -917,12 +976,14 @@ def run_campaign(
     rows = csv_rows(spec, cells, results)
     write_csv(out / "results.csv", rows)
     env = envelope(spec, rows, base_cfg)
+    boxes = joint_boxes(spec, rows, base_cfg)
     with atomic_path(out / "envelope.json") as tmp:
-        tmp.write_text(json.dumps(env, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        doc = {**env, "boxes_jointly": boxes} if env else env
+        tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     png = report_png(spec, rows)
     if png is not None:
         write_bytes_atomic(out / "report.png", png)
-    return CampaignResult(rows, env, out, ran, time.perf_counter() - t0)
+    return CampaignResult(rows, env, out, ran, time.perf_counter() - t0, boxes)
 
 
 def format_result(res: CampaignResult) -> str:
@@ -941,6 +1002,12 @@ def format_result(res: CampaignResult) -> str:
         lines.append(
             f"  envelope {key} (nominal {e['nominal']}): alone {e['range_alone']}, "
             f"jointly {e['range_jointly']}"
+        )
+    if res.boxes:
+        b = res.boxes[0]
+        lines.append(
+            f"  largest all-pass box ({len(res.boxes)} maximal): "
+            + " × ".join(f"{k} {lo}…{hi}" for k, (lo, hi) in b.items())
         )
     lines.append(f"  results {res.out_dir / 'results.csv'}")
     return "\n".join(lines)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -14,7 +15,15 @@ from pathlib import Path
 import pytest
 
 from ballbot_rt.app import campaign
-from ballbot_rt.app.campaign import Criteria, judge, load_spec, run_campaign, scenarios
+from ballbot_rt.app.campaign import (
+    Criteria,
+    joint_boxes,
+    judge,
+    load_spec,
+    run_campaign,
+    scenarios,
+)
+from ballbot_rt.app.robot import load_robot_config
 from ballbot_rt.cli.rt import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,6 +74,7 @@ def test_smoke_campaign_local_has_every_outcome(local_run: Path) -> None:
     assert (local_run / "report.png").read_bytes()[:4] == b"\x89PNG"
     env = json.loads((local_run / "envelope.json").read_text())
     assert env["sim.mass_scale"]["range_alone"] == [0.9, 1.1]
+    assert env["boxes_jointly"] == [{"sim.mass_scale": [0.9, 1.1]}]
     # --keep failing: nothing failed, so no run dir is left
     assert not any((local_run / "runs").iterdir())
 
@@ -184,3 +194,34 @@ def test_bad_specs_are_one_line_exit_2(tmp_path: Path, capsys, body: str, needle
 def test_workers_and_dask_exclusive(tmp_path: Path, capsys) -> None:
     assert main(["campaign", str(SMOKE), "--workers", "2", "--dask", "tcp://x:1"]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_joint_boxes_are_the_maximal_all_pass_boxes_around_the_nominal() -> None:
+    """Two axes, nominal 1.0 each; (1.2, 1.2) and (0.8, 0.8) fail: the maximal boxes are
+    the L-shaped grid's two strips and nothing containing a failing point."""
+    spec = dataclasses.replace(
+        load_spec(SMOKE),
+        axes=(("sim.mass_scale", (0.8, 1.0, 1.2)), ("sim.friction_scale", (0.8, 1.0, 1.2))),
+        envelope_axes=("sim.mass_scale", "sim.friction_scale"),
+    )
+    fail = {("1.2", "1.2"), ("0.8", "0.8")}
+    rows = [
+        {"sim.mass_scale": m, "sim.friction_scale": f, "passed": "0" if (m, f) in fail else "1"}
+        for m in ("0.8", "1.0", "1.2")
+        for f in ("0.8", "1.0", "1.2")
+    ]
+    boxes = joint_boxes(spec, rows, load_robot_config(None))
+    assert boxes is not None
+    as_set = {tuple(tuple(v) for v in b.values()) for b in boxes}
+    assert as_set == {
+        ((0.8, 1.2), (1.0, 1.0)),
+        ((1.0, 1.0), (0.8, 1.2)),
+        ((0.8, 1.0), (1.0, 1.2)),
+        ((1.0, 1.2), (0.8, 1.0)),
+    }
+    # the nominal failing: no box at all
+    rows_nom = [
+        dict(r, passed="0") if r["sim.mass_scale"] == r["sim.friction_scale"] == "1.0" else r
+        for r in rows
+    ]
+    assert joint_boxes(spec, rows_nom, load_robot_config(None)) is None

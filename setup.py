@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import sys
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +22,8 @@ except ImportError:  # pragma: no cover
     from setuptools._distutils.errors import CCompilerError, DistutilsError
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # the package's own digest (ballbot_rt/__init__.py: stdlib only)
+from ballbot_rt import source_digest  # noqa: E402
 
 # The modules compiled by mypyc (paths below the repo root): the per-cycle path of a
 # lockstep run, controller then simulator. Chosen by cProfile of
@@ -62,8 +63,7 @@ def _write_build_info(compiled: list[str]) -> None:
     for rel in compiled:
         mod = rel.removesuffix(".py").replace("/", ".")
         text = (HERE / rel).read_bytes()
-        digest = f"{len(text)}:{zlib.crc32(text):08x}"
-        lines.append(f'    "{mod}": "{digest}",')
+        lines.append(f'    "{mod}": "{source_digest(text)}",')
     lines.append("}")
     (HERE / "ballbot_rt" / "_build_info.py").write_text("\n".join(lines) + "\n")
 

@@ -25,10 +25,15 @@ from importlib.machinery import SourceFileLoader as _SourceFileLoader
 PURE_ENV = "BALLBOT_RT_PURE"  # "1": import the .py sources even where compiled ones exist
 
 
-def stale_sources(compiled: dict[str, str], root: str) -> list[str]:
-    """The sources under ``root`` whose length:CRC-32 differs from ``compiled`` (module → it)."""
+def source_digest(text: bytes) -> str:
+    """``length:CRC-32`` of a module's source: what a build records (setup.py) and checks."""
     import zlib  # CRC-32 + length: cheap to import (hashlib's OpenSSL costs ~3 ms)
 
+    return f"{len(text)}:{zlib.crc32(text):08x}"
+
+
+def stale_sources(compiled: dict[str, str], root: str) -> list[str]:
+    """The sources under ``root`` whose length:CRC-32 differs from ``compiled`` (module → it)."""
     stale = []
     for mod, digest in compiled.items():
         path = _os.path.join(root, *mod.split(".")) + ".py"
@@ -38,7 +43,7 @@ def stale_sources(compiled: dict[str, str], root: str) -> list[str]:
         except OSError:
             stale.append(path)
             continue
-        if f"{len(text)}:{zlib.crc32(text):08x}" != digest:
+        if source_digest(text) != digest:
             stale.append(path)
     return stale
 

@@ -129,9 +129,9 @@ def sleep_comparison(rate_hz: float, seconds: float, work_us: float) -> dict[str
     }
 
 
-def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int]:
+def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int, float]:
     """(best real-time factor of ``runs`` runs, send's share of the wall time, µs per cycle of
-    the best run, sends). The share comes from one more run with ``LockstepBus.send`` timed:
+    the best run, sends, best factor of the whole session: set-up and write-up included). The share comes from one more run with ``LockstepBus.send`` timed:
     the timing wrapper's own cost (a Python call around a compiled one, 6 a cycle) stays out
     of the factor."""
     from ballbot_rt.protocol.inproc import LockstepBus
@@ -139,7 +139,8 @@ def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int
     cfg = load_config()
     plan = load_plan(REPO / "plans" / "1m_diag.npz", rate_hz=cfg.control.rate_hz)
 
-    def run() -> tuple[float, int]:
+    def run() -> tuple[float, int, float]:
+        t0 = time.perf_counter()
         res = run_session(
             SessionOptions(
                 cfg=cfg,
@@ -150,9 +151,11 @@ def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int
                 install_signal_handlers=False,
             )
         )
-        return res.result.wall_s, res.result.cycles
+        return res.result.wall_s, res.result.cycles, time.perf_counter() - t0
 
-    wall, cycles = min(run() for _ in range(max(1, runs)))
+    results = [run() for _ in range(max(1, runs))]
+    wall, cycles, _ = min(results)
+    session_s = min(r[2] for r in results)  # set-up, loop and write-up (can.log, run.mcap)
     spent = [0.0, 0]
     orig = LockstepBus.send
     perf = time.perf_counter
@@ -167,11 +170,11 @@ def lockstep_rtf(log_dir: Path, runs: int = 3) -> tuple[float, float, float, int
 
     LockstepBus.send = timed_send  # type: ignore[method-assign]  # measurement only
     try:
-        timed_wall, _ = run()
+        timed_wall, _, _ = run()
     finally:
         LockstepBus.send = orig  # type: ignore[method-assign]
     sim_s = cycles * cfg.control.period_s
-    return sim_s / wall, spent[0] / timed_wall, wall / cycles * 1e6, spent[1]
+    return sim_s / wall, spent[0] / timed_wall, wall / cycles * 1e6, spent[1], sim_s / session_s
 
 
 def main() -> int:
@@ -237,9 +240,11 @@ def main() -> int:
         if rt is not None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print("\n## lockstep 1m_diag (controller + simulator + CAN logger, one process)")
-        rtf, bus_share, us_per_cycle, sends = lockstep_rtf(log_dir)
+        rtf, bus_share, us_per_cycle, sends, session_rtf = lockstep_rtf(log_dir)
         print(f"   real-time factor {rtf:5.1f}×  ({us_per_cycle:.0f} µs per cycle; best of 3; "
               f"target ≥ 50×, issue 13; compiled modules: {len(native_modules())})")  # fmt: skip
+        print(f"   whole session    {session_rtf:5.1f}×  (set-up, loop and the write-up of "
+              "can.log, run.mcap, telemetry.npz)")  # fmt: skip
         print(f"   lockstep bus send: {100 * bus_share:4.1f} % of the wall time "
               f"({sends} sends, one shared frame each)")  # fmt: skip
         sync_to_command(args.seconds, rt, log_dir)

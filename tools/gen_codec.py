@@ -13,6 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ballbot_rt.errors import BallbotError
+from ballbot_rt.fileio import write_bytes_atomic
 from ballbot_rt.protocol.codec import GENERATED_MODULE, generated_module_source
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,12 +27,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / GENERATED_MODULE)
     ap.add_argument("--check", action="store_true", help="compare only; exit 1 if it differs")
     args = ap.parse_args(argv)
-    text = generated_module_source(args.dbc)
+    try:
+        text = generated_module_source(args.dbc)
+    except (BallbotError, OSError) as exc:  # a bad DBC: one line, exit 2, nothing written
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.check:
         same = args.out.is_file() and args.out.read_text(encoding="utf-8") == text
         print(f"{args.out}: {'up to date' if same else 'STALE: run python tools/gen_codec.py'}")
         return 0 if same else 1
-    args.out.write_text(text, encoding="utf-8")
+    try:
+        write_bytes_atomic(args.out, text.encode("utf-8"))
+    except OSError as exc:
+        print(f"error: {args.out}: cannot write: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out} ({len(text.splitlines())} lines) from {args.dbc}")
     return 0
 
